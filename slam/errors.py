@@ -1,0 +1,28 @@
+"""The exception family of semslam: one base, one subclass per kind of failure.
+
+The CLI turns any ``SemslamError`` into one line on stderr and a non-zero exit.
+"""
+
+
+class SemslamError(Exception):
+    """Base of every error semslam raises on purpose."""
+
+
+class DatasetError(SemslamError):
+    """A dataset path, file, calibration or image is missing, unreadable or inconsistent."""
+
+
+class ConfigError(SemslamError):
+    """A configuration file or value does not parse or is out of range."""
+
+
+class DepthError(SemslamError):
+    """A depth source cannot deliver depth (missing weights, no stereo pair, ...)."""
+
+
+class TrackingLost(SemslamError):
+    """The frontend could not estimate a pose and could not recover."""
+
+
+class EvaluationError(SemslamError):
+    """Trajectories cannot be evaluated (missing files, too few poses, no association)."""
