@@ -6,6 +6,8 @@ A loader is a class registered with ``@register_dataset("name")``. It is built a
 
 from __future__ import annotations
 
+import logging
+import re
 from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Callable, Iterator
@@ -15,7 +17,12 @@ import numpy as np
 from slam.errors import DatasetError
 from slam.types import Camera, Frame
 
+logger = logging.getLogger(__name__)
+
 _REGISTRY: dict[str, type["Dataset"]] = {}
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff")
+"""File name endings (lower case) that the folder-style loaders treat as images."""
 
 
 def register_dataset(name: str) -> Callable[[type["Dataset"]], type["Dataset"]]:
@@ -170,3 +177,147 @@ def load_camera_yaml(path: str | Path) -> Camera:
         raise DatasetError(f"{p}: dist has {dist.size} coefficients; expected 4, 5, 8, 12 or 14")
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
     return Camera(K=K, width=w, height=h, dist=dist, baseline_m=baseline)
+
+
+def natural_key(name: str) -> tuple:
+    """Sort key putting ``img2.png`` before ``img10.png`` (digit runs compare as numbers)."""
+    parts = re.split(r"(\d+)", name.lower())
+    return tuple(int(p) if k % 2 else p for k, p in enumerate(parts))
+
+
+def list_images(folder: Path, suffixes: tuple[str, ...] = IMAGE_SUFFIXES) -> list[Path]:
+    """Image files directly inside ``folder`` (by suffix, case-insensitive), in natural name order."""
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in suffixes]
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def read_times(path: Path) -> np.ndarray:
+    """A timestamps file, one time in seconds per non-empty line (first field), as (N,) float64."""
+    values = []
+    for n, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            values.append(float(line.split()[0]))
+        except ValueError:
+            raise DatasetError(f"{path}: line {n} is not a timestamp in seconds: {line.strip()[:60]!r}") from None
+    return np.asarray(values, dtype=np.float64)
+
+
+def pose_from_tum(tx: float, ty: float, tz: float, qx: float, qy: float, qz: float, qw: float) -> np.ndarray:
+    """One TUM-format pose (translation in metres, unit quaternion x y z w) as a (4, 4) float64 matrix."""
+    return poses_from_tum_rows(np.array([[tx, ty, tz, qx, qy, qz, qw]], dtype=np.float64))[0]
+
+
+def poses_from_tum_rows(rows: np.ndarray) -> np.ndarray:
+    """(N, 7) rows ``tx ty tz qx qy qz qw`` (metres, quaternion xyzw, normalised here) -> (N, 4, 4) float64.
+
+    Raises ``ValueError`` for a zero-norm quaternion.
+    """
+    from scipy.spatial.transform import Rotation
+
+    rows = np.asarray(rows, dtype=np.float64).reshape(-1, 7)
+    T = np.tile(np.eye(4), (len(rows), 1, 1))
+    if len(rows):
+        T[:, :3, :3] = Rotation.from_quat(rows[:, 3:7]).as_matrix()
+        T[:, :3, 3] = rows[:, :3]
+    return T
+
+
+def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM-format trajectory file ``timestamp tx ty tz qx qy qz qw`` (``#`` comments).
+
+    Returns ``t_s``: (N,) float64 seconds, strictly increasing, and ``T_world_x``: (N, 4, 4) float64,
+    the pose of whatever frame the file describes. A repeated timestamp (the official TUM fr2/desk
+    file has one) keeps its first pose with a warning; a decreasing one raises ``DatasetError``.
+    """
+    rows: list[list[float]] = []
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read trajectory file ({e.strerror})") from None
+    for n, line in enumerate(text.splitlines(), start=1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = line.replace(",", " ").split()
+        try:
+            values = [float(f) for f in fields]
+        except ValueError:
+            values = []
+        if len(values) != 8 or not np.all(np.isfinite(values)):
+            raise DatasetError(f"{path}: line {n} is not 'timestamp tx ty tz qx qy qz qw' (8 numbers): {line[:80]!r}")
+        if np.linalg.norm(values[4:8]) < 1e-9:
+            raise DatasetError(f"{path}: line {n} has a zero quaternion")
+        rows.append(values)
+    if not rows:
+        raise DatasetError(f"{path}: trajectory file has no poses; expected lines 'timestamp tx ty tz qx qy qz qw'")
+    data = np.asarray(rows, dtype=np.float64)
+    dup = np.nonzero(np.diff(data[:, 0]) == 0)[0]
+    if dup.size:
+        logger.warning("%s: %d repeated timestamp(s), keeping the first pose of each", path, dup.size)
+        data = np.delete(data, dup + 1, axis=0)
+    t = check_timestamps(data[:, 0], path)
+    return t, poses_from_tum_rows(data[:, 1:])
+
+
+def nearest_index(t_query: np.ndarray, t_ref: np.ndarray, max_dt_s: float) -> np.ndarray:
+    """Index of the nearest reference time within ``max_dt_s`` for each query, else -1.
+
+    t_query: (M,) float64 seconds. t_ref: (N,) float64 seconds, sorted. Returns (M,) int64.
+    """
+    t_query = np.asarray(t_query, dtype=np.float64).reshape(-1)
+    if len(t_ref) == 0:
+        return np.full(len(t_query), -1, dtype=np.int64)
+    i1 = np.clip(np.searchsorted(t_ref, t_query), 0, len(t_ref) - 1)
+    i0 = np.clip(i1 - 1, 0, len(t_ref) - 1)
+    pick = np.where(np.abs(t_ref[i0] - t_query) <= np.abs(t_ref[i1] - t_query), i0, i1)
+    return np.where(np.abs(t_ref[pick] - t_query) <= max_dt_s, pick, -1)
+
+
+def interpolate_poses(
+    t_query: np.ndarray, t_ref: np.ndarray, T_ref: np.ndarray, max_dt_s: float, max_gap_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Poses at ``t_query`` from a reference trajectory, interpolated where it brackets them.
+
+    t_query: (M,) float64 seconds. t_ref: (N,) float64 seconds, strictly increasing. T_ref: (N, 4, 4)
+    float64. A query between two reference samples at most ``max_gap_s`` apart gets the linear
+    interpolation of the positions and the slerp of the rotations; any other query takes the nearest
+    sample if it lies within ``max_dt_s``. Returns ``T``: (M, 4, 4) float64 (identity where invalid)
+    and ``valid``: (M,) bool.
+    """
+    from scipy.spatial.transform import Rotation
+
+    t_query = np.asarray(t_query, dtype=np.float64).reshape(-1)
+    m, n = len(t_query), len(t_ref)
+    T = np.tile(np.eye(4), (m, 1, 1))
+    valid = np.zeros(m, dtype=bool)
+    if m == 0 or n == 0:
+        return T, valid
+    i1 = np.searchsorted(t_ref, t_query, side="right")
+    i0 = i1 - 1
+    inside = (i0 >= 0) & (i1 < n)
+    i0c, i1c = np.clip(i0, 0, n - 1), np.clip(i1, 0, n - 1)
+    bracket = inside & (t_ref[i1c] - t_ref[i0c] <= max_gap_s)
+
+    # Bracketed queries: lerp the position, slerp the rotation.
+    if bracket.any():
+        a, b = i0c[bracket], i1c[bracket]
+        alpha = (t_query[bracket] - t_ref[a]) / (t_ref[b] - t_ref[a])
+        r0 = Rotation.from_matrix(T_ref[a, :3, :3])
+        rel = (r0.inv() * Rotation.from_matrix(T_ref[b, :3, :3])).as_rotvec()
+        T[bracket, :3, :3] = (r0 * Rotation.from_rotvec(alpha[:, None] * rel)).as_matrix()
+        T[bracket, :3, 3] = (1 - alpha)[:, None] * T_ref[a, :3, 3] + alpha[:, None] * T_ref[b, :3, 3]
+        valid[bracket] = True
+
+    # The rest (ends of the reference, gaps): the nearest sample, if close enough.
+    rest = ~bracket
+    if rest.any():
+        d0 = np.where(i0[rest] >= 0, np.abs(t_query[rest] - t_ref[i0c[rest]]), np.inf)
+        d1 = np.where(i1[rest] < n, np.abs(t_ref[i1c[rest]] - t_query[rest]), np.inf)
+        nearest = np.where(d0 <= d1, i0c[rest], i1c[rest])
+        ok = np.minimum(d0, d1) <= max_dt_s
+        idx = np.nonzero(rest)[0][ok]
+        T[idx] = T_ref[nearest[ok]]
+        valid[idx] = True
+    return T, valid

@@ -1,0 +1,158 @@
+"""Depth sources: where the depth of a keypoint comes from instead of triangulation.
+
+Seed 004 feeds predicted depth to an RGB-D tracker; here every source hands the frontend a dense
+``depth_m`` (H, W) float32 map in metres with 0 meaning "no valid depth". ``sensor`` takes the
+dataset's depth, ``stereo`` runs OpenCV SGBM on rectified pairs, ``net`` wraps a learned
+``DepthPredictor`` that ``app`` plugs in (slam never imports torch).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Literal, Protocol, runtime_checkable
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from slam.errors import DepthError
+from slam.types import Camera, Frame
+
+log = logging.getLogger(__name__)
+
+
+@runtime_checkable
+class DepthPredictor(Protocol):
+    """A learned monocular depth network as the frontend sees it.
+
+    ``predict(rgb)``: rgb (H, W, 3) uint8 -> depth_m (H, W) float32 metres at the input resolution.
+    """
+
+    def predict(self, rgb: np.ndarray) -> np.ndarray: ...
+
+
+class DepthSource(Protocol):
+    """Anything that gives a frame a dense depth map."""
+
+    name: str
+
+    def depth(self, frame: Frame) -> np.ndarray:
+        """depth_m (H, W) float32 metres for ``frame``, 0 where invalid (already validated)."""
+        ...
+
+
+class DepthConfig(BaseModel):
+    """Which depth source feeds the tracker and how its values are trusted."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    source: Literal["sensor", "stereo", "net"] = "sensor"
+    """sensor: the dataset's depth; stereo: SGBM on rectified pairs; net: the learned depth network."""
+    min_depth_m: float = Field(0.1, gt=0)
+    """Depths below this are masked as invalid."""
+    max_depth_m: float = Field(40.0, gt=0)
+    """Depths above this are masked as invalid (stereo and nets are unreliable far away)."""
+    weights: str | None = None
+    """Path to the depth network weights (``source: net``)."""
+    sgbm_num_disparities: int = Field(128, ge=16, multiple_of=16)
+    """SGBM disparity search range in pixels (a multiple of 16)."""
+    sgbm_block_size: int = Field(11, ge=3)
+    """SGBM matching block size in pixels (odd)."""
+    sgbm_downscale: int = Field(1, ge=1, le=4)
+    """Run SGBM on images downscaled by this integer factor (faster, coarser)."""
+
+
+def validate_depth(depth_m: np.ndarray, min_depth_m: float, max_depth_m: float) -> np.ndarray:
+    """Mask NaN, inf, zero, negative and out-of-range depths to 0.
+
+    depth_m: (H, W) any float or int dtype, metres. Returns (H, W) float32 with 0 where invalid.
+    """
+    d = np.asarray(depth_m, dtype=np.float32)
+    if d.ndim != 2:
+        raise DepthError(f"depth map has shape {d.shape}; expected (H, W)")
+    ok = np.isfinite(d) & (d >= min_depth_m) & (d <= max_depth_m)
+    return np.where(ok, d, np.float32(0.0)).astype(np.float32, copy=False)
+
+
+class SensorDepth:
+    """The dataset's own depth (TUM/NYU Kinect, synthetic ground truth)."""
+
+    name = "sensor"
+
+    def __init__(self, cfg: DepthConfig):
+        self.cfg = cfg
+
+    def depth(self, frame: Frame) -> np.ndarray:
+        if frame.depth_m is None:
+            raise DepthError(f"frame {frame.index} has no sensor depth; this dataset needs --depth stereo or --depth net")
+        return validate_depth(frame.depth_m, self.cfg.min_depth_m, self.cfg.max_depth_m)
+
+
+class StereoDepth:
+    """Dense depth from a rectified stereo pair with OpenCV's semi-global block matching.
+
+    depth = fx * baseline / disparity; pixels without a confident disparity are 0.
+    """
+
+    name = "stereo"
+
+    def __init__(self, cfg: DepthConfig, camera: Camera):
+        import cv2
+
+        if not camera.baseline_m:
+            raise DepthError("stereo depth needs a stereo camera with a baseline; this dataset has none (use --depth sensor or net)")
+        self.cfg, self.camera = cfg, camera
+        s = cfg.sgbm_downscale
+        nd = max(16, (cfg.sgbm_num_disparities // s) // 16 * 16)
+        bs = cfg.sgbm_block_size | 1
+        self._sgbm = cv2.StereoSGBM_create(
+            minDisparity=0, numDisparities=nd, blockSize=bs, P1=8 * bs * bs, P2=32 * bs * bs,
+            disp12MaxDiff=1, uniquenessRatio=10, speckleWindowSize=100, speckleRange=2,
+            mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+        )
+
+    def depth(self, frame: Frame) -> np.ndarray:
+        import cv2
+
+        if frame.rgb_right is None:
+            raise DepthError(f"frame {frame.index} has no right image; stereo depth needs a rectified pair")
+        left = cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2GRAY)
+        right = cv2.cvtColor(frame.rgb_right, cv2.COLOR_RGB2GRAY)
+        s = self.cfg.sgbm_downscale
+        if s > 1:
+            size = (left.shape[1] // s, left.shape[0] // s)
+            left, right = cv2.resize(left, size, interpolation=cv2.INTER_AREA), cv2.resize(right, size, interpolation=cv2.INTER_AREA)
+        disp = self._sgbm.compute(left, right).astype(np.float32) / 16.0
+        if s > 1:
+            disp = cv2.resize(disp, (frame.rgb.shape[1], frame.rgb.shape[0]), interpolation=cv2.INTER_NEAREST) * s
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = np.where(disp > 0.5, self.camera.fx * self.camera.baseline_m / disp, 0.0)
+        return validate_depth(depth, self.cfg.min_depth_m, self.cfg.max_depth_m)
+
+
+class NetDepth:
+    """Depth predicted by a learned network (seed 004's FCN) from the frame's RGB image."""
+
+    name = "net"
+
+    def __init__(self, cfg: DepthConfig, predictor: DepthPredictor):
+        self.cfg, self.predictor = cfg, predictor
+
+    def depth(self, frame: Frame) -> np.ndarray:
+        d = self.predictor.predict(frame.rgb)
+        if d.shape != frame.rgb.shape[:2]:
+            raise DepthError(f"depth network returned {d.shape}, expected the image size {frame.rgb.shape[:2]}")
+        return validate_depth(d, self.cfg.min_depth_m, self.cfg.max_depth_m)
+
+
+def build_depth_source(cfg: DepthConfig, camera: Camera, predictor: DepthPredictor | None = None) -> DepthSource:
+    """The depth source ``cfg.source``; ``net`` needs ``predictor`` (built by ``app`` from the weights)."""
+    if cfg.source == "sensor":
+        return SensorDepth(cfg)
+    if cfg.source == "stereo":
+        return StereoDepth(cfg, camera)
+    if predictor is None:
+        raise DepthError(
+            "--depth net needs a trained depth network: none is available yet (no weights given or the "
+            "depth-network module is not installed); use --depth sensor or --depth stereo, or pass --depth-weights PATH"
+        )
+    return NetDepth(cfg, predictor)

@@ -1,0 +1,146 @@
+"""ORB features with an even spatial spread, lifted to 3D with the frame's depth."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from slam.types import Camera
+
+# Number of set bits of every byte value, for vectorised Hamming distances.
+_POPCOUNT = np.array([bin(i).count("1") for i in range(256)], dtype=np.uint8)
+
+
+class FeatureConfig(BaseModel):
+    """ORB extraction and grid bucketing."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    n_features: int = Field(1500, ge=50)
+    """Keypoints kept per frame after bucketing."""
+    scale_factor: float = Field(1.2, gt=1.0)
+    """Pyramid scale between levels."""
+    n_levels: int = Field(8, ge=1)
+    """Pyramid levels."""
+    fast_threshold: int = Field(12, ge=1)
+    """FAST corner threshold (lower finds corners in low-contrast regions)."""
+    grid_cols: int = Field(12, ge=1)
+    """Bucketing grid columns: keypoints are spread evenly over the image."""
+    grid_rows: int = Field(8, ge=1)
+    """Bucketing grid rows."""
+
+
+@dataclass
+class Features:
+    """Keypoints of one frame.
+
+    uv: (N, 2) float64 undistorted pixel coordinates. uv_raw: (N, 2) float32 detected pixel
+    coordinates. octave: (N,) int pyramid level. desc: (N, 32) uint8 ORB descriptors.
+    depth_m: (N,) float32 metres at each keypoint, 0 = no valid depth. xyz_cam: (N, 3) float64
+    metres, camera frame (NaN rows where depth is invalid).
+    """
+
+    uv: np.ndarray
+    uv_raw: np.ndarray
+    octave: np.ndarray
+    desc: np.ndarray
+    depth_m: np.ndarray
+    xyz_cam: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.uv)
+
+    @property
+    def has_depth(self) -> np.ndarray:
+        return self.depth_m > 0
+
+
+class OrbExtractor:
+    """ORB on a pyramid, then grid bucketing so every image region contributes keypoints."""
+
+    def __init__(self, cfg: FeatureConfig):
+        self.cfg = cfg
+        self._orb = cv2.ORB_create(
+            nfeatures=cfg.n_features * 3, scaleFactor=cfg.scale_factor, nlevels=cfg.n_levels,
+            edgeThreshold=19, patchSize=31, fastThreshold=cfg.fast_threshold,
+        )
+
+    def detect(self, gray: np.ndarray) -> tuple[list, np.ndarray]:
+        """ORB keypoints spread over a grid, with descriptors (K, 32) uint8."""
+        kps = self._orb.detect(gray, None)
+        kps = self._bucket(kps, gray.shape)
+        kps, desc = self._orb.compute(gray, kps)
+        if desc is None:
+            return [], np.zeros((0, 32), np.uint8)
+        return list(kps), desc
+
+    def _bucket(self, kps, shape) -> list:
+        """Keep the strongest keypoints of each grid cell, then fill the budget with the best rest."""
+        cfg = self.cfg
+        if len(kps) <= cfg.n_features:
+            return list(kps)
+        h, w = shape[:2]
+        pts = np.array([k.pt for k in kps], dtype=np.float32)
+        resp = np.array([k.response for k in kps], dtype=np.float32)
+        cell = (np.minimum(pts[:, 1] * cfg.grid_rows // h, cfg.grid_rows - 1) * cfg.grid_cols
+                + np.minimum(pts[:, 0] * cfg.grid_cols // w, cfg.grid_cols - 1)).astype(np.int64)
+        per_cell = max(1, cfg.n_features // (cfg.grid_rows * cfg.grid_cols))
+        # Rank of each keypoint inside its cell by response.
+        order = np.lexsort((-resp, cell))
+        sorted_cell = cell[order]
+        first = np.searchsorted(sorted_cell, sorted_cell, side="left")
+        rank = np.empty_like(order)
+        rank[order] = np.arange(len(order)) - first
+        keep = rank < per_cell
+        chosen = np.nonzero(keep)[0]
+        if len(chosen) < cfg.n_features:
+            rest = np.nonzero(~keep)[0]
+            rest = rest[np.argsort(-resp[rest])][: cfg.n_features - len(chosen)]
+            chosen = np.concatenate([chosen, rest])
+        elif len(chosen) > cfg.n_features:
+            chosen = chosen[np.argsort(-resp[chosen])][: cfg.n_features]
+        return [kps[i] for i in chosen]
+
+
+def extract_features(extractor: OrbExtractor, rgb: np.ndarray, depth_m: np.ndarray | None, camera: Camera) -> Features:
+    """Detect ORB keypoints on ``rgb`` and lift them with ``depth_m``.
+
+    rgb: (H, W, 3) uint8. depth_m: (H, W) float32 metres (0 = invalid) registered to ``rgb``, or None.
+    """
+    gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
+    kps, desc = extractor.detect(gray)
+    n = len(kps)
+    uv_raw = np.array([k.pt for k in kps], dtype=np.float32).reshape(n, 2)
+    octave = np.array([k.octave for k in kps], dtype=np.int32).reshape(n)
+    if n and np.any(camera.dist):
+        uv = cv2.undistortPoints(uv_raw.reshape(-1, 1, 2), camera.K, camera.dist, P=camera.K).reshape(n, 2).astype(np.float64)
+    else:
+        uv = uv_raw.astype(np.float64)
+    if depth_m is not None and n:
+        h, w = depth_m.shape
+        ui = np.clip(np.rint(uv_raw[:, 0]).astype(int), 0, w - 1)
+        vi = np.clip(np.rint(uv_raw[:, 1]).astype(int), 0, h - 1)
+        d = depth_m[vi, ui].astype(np.float32)
+    else:
+        d = np.zeros(n, np.float32)
+    return Features(uv=uv, uv_raw=uv_raw, octave=octave, desc=desc, depth_m=d, xyz_cam=backproject(uv, d, camera.K))
+
+
+def backproject(uv: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels to camera-frame points.
+
+    uv: (N, 2) float64 undistorted pixels; depth_m: (N,) metres (0 = invalid). Returns (N, 3)
+    float64 metres in the camera frame, NaN rows where depth is invalid.
+    """
+    z = np.where(depth_m > 0, depth_m, np.nan).astype(np.float64)
+    x = (uv[:, 0] - K[0, 2]) / K[0, 0] * z
+    y = (uv[:, 1] - K[1, 2]) / K[1, 1] * z
+    return np.stack([x, y, z], axis=1)
+
+
+def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise Hamming distance of two (N, 32) uint8 descriptor arrays -> (N,) int."""
+    return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=1, dtype=np.int32)

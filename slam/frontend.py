@@ -1,0 +1,474 @@
+"""The tracking frontend: ORB features with depth, a local map, 3D-2D tracking, keyframes.
+
+This is the RGB-D mode of ORB-SLAM2 (seed 004 feeds it predicted depth): every keypoint with a
+valid depth is a 3D point at once, so there is no monocular initialisation and pure rotation is
+harmless. Per frame: predict the pose with a constant-velocity model, match the frame's keypoints
+to local map points by projection, estimate the pose with PnP + RANSAC, refine it on reprojection
+error, match again with the refined pose, refine once more, then decide on a keyframe. Keyframes
+add map points from unmatched keypoints and fuse the depth of matched ones.
+
+The frontend has no I/O. Its seams: ``track(...) -> FrameResult`` per frame, ``keyframes`` and
+``map`` for the back end and the semantic map, and ``apply_correction(...)`` for pose-graph updates.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
+
+from slam.features import FeatureConfig, Features, OrbExtractor, extract_features, hamming
+from slam.geometry import T_to_rvec_tvec, inv_se3, project, rotation_angle_deg, rvec_tvec_to_T, transform
+from slam.pose_optimizer import refine_pose
+from slam.types import Camera
+
+log = logging.getLogger(__name__)
+
+
+class FrontendConfig(BaseModel):
+    """Tracking, keyframe and map-point settings."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    features: FeatureConfig = FeatureConfig()
+    """ORB extraction."""
+    match_radius_px: float = Field(15.0, gt=0)
+    """Search radius around a map point's predicted projection (first pass, constant velocity)."""
+    refine_radius_px: float = Field(4.0, gt=0)
+    """Search radius of the second matching pass, after the first pose estimate."""
+    max_hamming: int = Field(64, ge=1, le=256)
+    """Largest accepted ORB descriptor distance."""
+    ratio: float = Field(0.9, gt=0, le=1)
+    """Best/second-best descriptor distance ratio among the candidates of a map point."""
+    pnp_reproj_px: float = Field(3.0, gt=0)
+    """RANSAC inlier threshold on reprojection error."""
+    pnp_iterations: int = Field(100, ge=10)
+    """RANSAC iterations."""
+    min_inliers: int = Field(25, ge=6)
+    """Fewer inliers than this means tracking failed for the frame."""
+    local_keyframes: int = Field(8, ge=1)
+    """Map points seen by the last this-many keyframes form the local map."""
+    kf_max_frames: int = Field(10, ge=1)
+    """Insert a keyframe at least every this-many frames."""
+    kf_min_tracked_ratio: float = Field(0.75, gt=0, le=1)
+    """Insert a keyframe when the tracked points fall below this fraction of the reference keyframe's."""
+    kf_min_translation_m: float = Field(0.5, gt=0)
+    """Insert a keyframe after this much translation from the last one."""
+    kf_max_rotation_deg: float = Field(10.0, gt=0)
+    """Insert a keyframe after this much rotation from the last one."""
+    min_init_points: int = Field(50, ge=6)
+    """Points with valid depth needed to start a map."""
+    max_new_points_per_kf: int = Field(1000, ge=0)
+    """Cap on map points created by one keyframe."""
+    cull_min_found_ratio: float = Field(0.25, ge=0, le=1)
+    """Points found in fewer than this fraction of the frames they should be visible in are culled."""
+    cull_min_visible: int = Field(8, ge=1)
+    """A point's found ratio is judged only after this many predicted visibilities."""
+    depth_sigma_per_m2: float = Field(0.01, gt=0)
+    """Depth noise model for fusing repeated measurements: sigma = this * z^2 (metres)."""
+    virtual_baseline_m: float = Field(0.08, ge=0)
+    """Baseline of the virtual right camera that turns keypoint depth into a pose residual when the
+    camera is not stereo (ORB-SLAM2 RGB-D uses the same device); 0 uses reprojection only."""
+    depth_residual_max_baselines: float = Field(10.0, ge=0)
+    """Keypoint depth enters pose refinement only closer than this many baselines (ORB-SLAM2 uses
+    35-40; 10 measured best on KITTI 06 stereo, where far SGBM depth is noisy)."""
+    max_lost_frames: int = Field(5, ge=1)
+    """After this many consecutive lost frames the frontend starts a new map at the predicted pose."""
+
+
+@dataclass
+class Keyframe:
+    """A keyframe: its pose, features and which map point each keypoint observes.
+
+    T_world_cam: (4, 4) float64. point_ids: (N,) int64 map point per keypoint, -1 for none.
+    """
+
+    id: int
+    frame_index: int
+    timestamp_s: float
+    T_world_cam: np.ndarray
+    features: Features
+    point_ids: np.ndarray
+
+
+@dataclass
+class FrameResult:
+    """What the frontend made of one frame (handed to the run loop and the viewer).
+
+    T_world_cam: (4, 4) float64 estimated pose. state: "INIT" (map started on this frame), "OK",
+    "RELOCALIZED", "LOST" (pose is a prediction). keypoints_uv: (N, 2) float64 pixels;
+    tracked: (N,) bool keypoints matched to map points as inliers. timings_ms: per step.
+    """
+
+    index: int
+    timestamp_s: float
+    T_world_cam: np.ndarray
+    state: str
+    n_matches: int
+    n_inliers: int
+    keypoints_uv: np.ndarray
+    tracked: np.ndarray
+    keyframe_id: int | None = None
+    new_map: bool = False
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def is_keyframe(self) -> bool:
+        return self.keyframe_id is not None
+
+
+class MapPoints:
+    """Struct of arrays for all map points; grows at keyframes, never shrinks (dead points are flagged).
+
+    xyz: (M, 3) float64 world metres. desc: (M, 32) uint8. weight: (M,) fused inverse variance.
+    ref_kf: (M,) keyframe the point moves with under pose corrections. last_kf: (M,) last keyframe
+    that observed it. n_visible / n_found: (M,) predicted visibilities and successful matches.
+    alive: (M,) bool. color: (M, 3) uint8 RGB.
+    """
+
+    def __init__(self) -> None:
+        self.xyz = np.zeros((0, 3))
+        self.desc = np.zeros((0, 32), np.uint8)
+        self.weight = np.zeros(0)
+        self.ref_kf = np.zeros(0, np.int64)
+        self.last_kf = np.zeros(0, np.int64)
+        self.n_visible = np.zeros(0, np.int64)
+        self.n_found = np.zeros(0, np.int64)
+        self.alive = np.zeros(0, bool)
+        self.color = np.zeros((0, 3), np.uint8)
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    @property
+    def n_alive(self) -> int:
+        return int(self.alive.sum())
+
+    def add(self, xyz: np.ndarray, desc: np.ndarray, weight: np.ndarray, kf_id: int, color: np.ndarray) -> np.ndarray:
+        """Append points; returns their ids (K,) int64."""
+        k = len(xyz)
+        ids = np.arange(len(self), len(self) + k, dtype=np.int64)
+        self.xyz = np.concatenate([self.xyz, xyz])
+        self.desc = np.concatenate([self.desc, desc])
+        self.weight = np.concatenate([self.weight, weight])
+        self.ref_kf = np.concatenate([self.ref_kf, np.full(k, kf_id, np.int64)])
+        self.last_kf = np.concatenate([self.last_kf, np.full(k, kf_id, np.int64)])
+        self.n_visible = np.concatenate([self.n_visible, np.ones(k, np.int64)])
+        self.n_found = np.concatenate([self.n_found, np.ones(k, np.int64)])
+        self.alive = np.concatenate([self.alive, np.ones(k, bool)])
+        self.color = np.concatenate([self.color, color.astype(np.uint8)])
+        return ids
+
+
+@dataclass
+class _Matches:
+    """Keypoint index -> map point id pairs with their descriptor distances."""
+
+    kp: np.ndarray
+    pt: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.kp)
+
+
+class Frontend:
+    """Depth-fed ORB tracking against a local map (see the module docstring)."""
+
+    def __init__(self, cfg: FrontendConfig, camera: Camera):
+        self.cfg, self.camera = cfg, camera
+        self.K = camera.K.astype(np.float64)
+        self.extractor = OrbExtractor(cfg.features)
+        # fx * baseline for the depth residual of pose refinement: the real stereo baseline, else a virtual one.
+        b = camera.baseline_m or cfg.virtual_baseline_m
+        self._bf = camera.fx * b
+        self._close_depth_m = cfg.depth_residual_max_baselines * b
+        self.map = MapPoints()
+        self.keyframes: list[Keyframe] = []
+        self._T_last: np.ndarray | None = None
+        self._velocity = np.eye(4)
+        self._lost_count = 0
+        self._ref_tracked: int | None = None
+        self._frames_since_kf = 0
+
+    # ----------------------------------------------------------------- per frame
+    def track(self, index: int, timestamp_s: float, rgb: np.ndarray, depth_m: np.ndarray | None) -> FrameResult:
+        """Track one frame.
+
+        rgb: (H, W, 3) uint8. depth_m: (H, W) float32 metres (0 = invalid), validated by the depth source.
+        """
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        feats = extract_features(self.extractor, rgb, depth_m, self.camera)
+        timings["features"] = _ms(t0)
+
+        if not self.keyframes:
+            return self._start_map(index, timestamp_s, rgb, feats, np.eye(4), timings, new_map=False)
+
+        T_pred = self._T_last @ self._velocity
+        result = self._track_local_map(feats, T_pred, timings)
+        state = "OK"
+        if result is None:
+            t0 = time.perf_counter()
+            result = self._relocalize(feats)
+            timings["relocalize"] = _ms(t0)
+            state = "RELOCALIZED"
+        if result is None:
+            return self._lost(index, timestamp_s, rgb, feats, T_pred, timings)
+
+        T_world_cam, matches, n_matches = result
+        self._lost_count = 0
+        self._velocity = inv_se3(self._T_last) @ T_world_cam
+        self._T_last = T_world_cam
+        tracked = np.zeros(len(feats), bool)
+        tracked[matches.kp] = True
+        frame = FrameResult(index, timestamp_s, T_world_cam, state, n_matches, len(matches), feats.uv, tracked, timings_ms=timings)
+
+        t0 = time.perf_counter()
+        self._frames_since_kf += 1
+        if self._ref_tracked is None:
+            # Reference for the keyframe decision: what the first frame after a keyframe tracks.
+            self._ref_tracked = len(matches)
+        if self._need_keyframe(T_world_cam, len(matches)):
+            frame.keyframe_id = self._insert_keyframe(index, timestamp_s, rgb, feats, T_world_cam, matches)
+        timings["mapping"] = _ms(t0)
+        return frame
+
+    # ----------------------------------------------------------------- tracking
+    def _track_local_map(self, feats: Features, T_pred: np.ndarray, timings: dict) -> tuple[np.ndarray, _Matches, int] | None:
+        """Projection matching + PnP RANSAC + refinement; None when too few inliers."""
+        cfg = self.cfg
+        local = self._local_point_ids()
+        t0 = time.perf_counter()
+        matches, visible = self._match_by_projection(feats, local, T_pred, cfg.match_radius_px)
+        timings["matching"] = _ms(t0)
+        if len(matches) < cfg.min_inliers:
+            return None
+
+        t0 = time.perf_counter()
+        T_cw = inv_se3(T_pred)
+        rvec, tvec = T_to_rvec_tvec(T_cw)
+        obj = self.map.xyz[matches.pt]
+        img = feats.uv[matches.kp]
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            obj, img, self.K, None, rvec, tvec, useExtrinsicGuess=True, iterationsCount=cfg.pnp_iterations,
+            reprojectionError=cfg.pnp_reproj_px, confidence=0.999, flags=cv2.SOLVEPNP_ITERATIVE,
+        )
+        timings["pnp"] = _ms(t0)
+        if not ok or inl is None or len(inl) < cfg.min_inliers:
+            return None
+        inl = inl.reshape(-1)
+
+        t0 = time.perf_counter()
+        T_cw, _ = self._refine_robust(rvec_tvec_to_T(rvec, tvec), matches.pt[inl], feats, matches.kp[inl])
+        timings["refine"] = _ms(t0)
+
+        # Second pass: more matches with a tight radius around the refined projections.
+        t0 = time.perf_counter()
+        matches, visible = self._match_by_projection(feats, local, inv_se3(T_cw), cfg.refine_radius_px)
+        timings["matching"] += _ms(t0)
+        t0 = time.perf_counter()
+        T_cw, keep = self._refine_robust(T_cw, matches.pt, feats, matches.kp)
+        timings["refine"] += _ms(t0)
+        n_matches = len(matches)
+        matches = _Matches(matches.kp[keep], matches.pt[keep])
+        if len(matches) < cfg.min_inliers:
+            return None
+        self.map.n_visible[visible] += 1
+        self.map.n_found[matches.pt] += 1
+        return inv_se3(T_cw), matches, n_matches
+
+    def _refine_robust(self, T_cw: np.ndarray, pt: np.ndarray, feats: Features, kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Motion-only refinement (``slam.pose_optimizer``) of T_cam_world on matches (pt, kp)."""
+        sigma = self.cfg.features.scale_factor ** feats.octave[kp]
+        # Like ORB-SLAM2, keypoint depth is trusted only for close points.
+        d = feats.depth_m[kp]
+        d = np.where(d < self._close_depth_m, d, 0.0)
+        return refine_pose(T_cw, self.map.xyz[pt], feats.uv[kp], d, self.K, self._bf, sigma)
+
+    def _local_point_ids(self) -> np.ndarray:
+        kf_id = self.keyframes[-1].id
+        return np.nonzero(self.map.alive & (self.map.last_kf > kf_id - self.cfg.local_keyframes))[0]
+
+    def _match_by_projection(self, feats: Features, point_ids: np.ndarray, T_world_cam: np.ndarray, radius_px: float) -> tuple[_Matches, np.ndarray]:
+        """Match map points to keypoints near their projections under ``T_world_cam``.
+
+        Each map point takes the nearest-in-descriptor keypoint within ``radius_px`` (ratio test
+        among its candidates); each keypoint keeps its best map point. Returns the matches and the
+        ids of the points predicted to be visible.
+        """
+        cfg, cam = self.cfg, self.camera
+        empty = _Matches(np.zeros(0, np.int64), np.zeros(0, np.int64))
+        if len(point_ids) == 0 or len(feats) == 0:
+            return empty, point_ids[:0]
+        uv, z = project(self.K, inv_se3(T_world_cam), self.map.xyz[point_ids])
+        inside = (z > 0.05) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
+        point_ids, uv = point_ids[inside], uv[inside]
+        if len(point_ids) == 0:
+            return empty, point_ids
+        pairs = cKDTree(uv).sparse_distance_matrix(cKDTree(feats.uv), radius_px, output_type="ndarray")
+        if len(pairs) == 0:
+            return empty, point_ids
+        pi, ki = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
+        dist = hamming(self.map.desc[point_ids[pi]], feats.desc[ki])
+        # Best and second-best candidate per map point.
+        order = np.lexsort((dist, pi))
+        pi, ki, dist = pi[order], ki[order], dist[order]
+        first = np.ones(len(pi), bool)
+        first[1:] = pi[1:] != pi[:-1]
+        best = np.nonzero(first)[0]
+        second = np.minimum(best + 1, len(pi) - 1)
+        has_second = (best + 1 < len(pi)) & (pi[second] == pi[best])
+        d1 = dist[best]
+        d2 = np.where(has_second, dist[second], 256)
+        good = (d1 <= cfg.max_hamming) & (d1 < cfg.ratio * d2)
+        best = best[good]
+        pi_b, ki_b, d_b = pi[best], ki[best], dist[best]
+        # One map point per keypoint: keep the smallest distance.
+        order = np.lexsort((d_b, ki_b))
+        ki_b, pi_b = ki_b[order], pi_b[order]
+        uniq = np.ones(len(ki_b), bool)
+        uniq[1:] = ki_b[1:] != ki_b[:-1]
+        return _Matches(ki_b[uniq], point_ids[pi_b[uniq]]), point_ids
+
+    def _relocalize(self, feats: Features) -> tuple[np.ndarray, _Matches, int] | None:
+        """Match descriptors against the points of recent keyframes without a pose prior, then PnP RANSAC."""
+        cfg = self.cfg
+        ids = self._local_point_ids()
+        if len(ids) < cfg.min_inliers or len(feats) < cfg.min_inliers:
+            return None
+        bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+        knn = bf.knnMatch(feats.desc, self.map.desc[ids], k=2)
+        kp, pt = [], []
+        for m in knn:
+            if len(m) == 2 and m[0].distance <= cfg.max_hamming and m[0].distance < 0.8 * m[1].distance:
+                kp.append(m[0].queryIdx)
+                pt.append(ids[m[0].trainIdx])
+        if len(kp) < cfg.min_inliers:
+            return None
+        kp, pt = np.array(kp), np.array(pt)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            self.map.xyz[pt], feats.uv[kp], self.K, None, iterationsCount=300,
+            reprojectionError=cfg.pnp_reproj_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP,
+        )
+        if not ok or inl is None or len(inl) < cfg.min_inliers:
+            return None
+        inl = inl.reshape(-1)
+        T_cw, keep = self._refine_robust(rvec_tvec_to_T(rvec, tvec), pt[inl], feats, kp[inl])
+        if keep.sum() < cfg.min_inliers:
+            return None
+        log.info("relocalised with %d inliers", int(keep.sum()))
+        return inv_se3(T_cw), _Matches(kp[inl][keep], pt[inl][keep]), len(kp)
+
+    def _lost(self, index, timestamp_s, rgb, feats, T_pred, timings) -> FrameResult:
+        """Tracking failed: keep the predicted pose; after too many lost frames start a new map."""
+        self._lost_count += 1
+        log.warning("frame %d: tracking lost (%d in a row)", index, self._lost_count)
+        if self._lost_count >= self.cfg.max_lost_frames:
+            res = self._start_map(index, timestamp_s, rgb, feats, T_pred, timings, new_map=True)
+            if res.state == "INIT":
+                return res
+        self._T_last = T_pred
+        return FrameResult(index, timestamp_s, T_pred, "LOST", 0, 0, feats.uv, np.zeros(len(feats), bool), timings_ms=timings)
+
+    # ----------------------------------------------------------------- mapping
+    def _start_map(self, index, timestamp_s, rgb, feats: Features, T_world_cam, timings, new_map: bool) -> FrameResult:
+        n_valid = int(feats.has_depth.sum())
+        if n_valid < self.cfg.min_init_points:
+            log.warning("frame %d: only %d keypoints with valid depth, need %d to start a map", index, n_valid, self.cfg.min_init_points)
+            state = "LOST" if self.keyframes else "WAIT"
+            return FrameResult(index, timestamp_s, T_world_cam, state, 0, 0, feats.uv, np.zeros(len(feats), bool), timings_ms=timings)
+        if new_map:
+            # The old local map could not be recovered: retire it so the new one is not confused by it.
+            self.map.alive[:] = False
+            log.warning("frame %d: starting a new map after %d lost frames", index, self._lost_count)
+        self._T_last = T_world_cam
+        self._velocity = np.eye(4)
+        self._lost_count = 0
+        kf_id = self._insert_keyframe(index, timestamp_s, rgb, feats, T_world_cam, _Matches(np.zeros(0, np.int64), np.zeros(0, np.int64)))
+        return FrameResult(index, timestamp_s, T_world_cam, "INIT", 0, 0, feats.uv, np.zeros(len(feats), bool),
+                           keyframe_id=kf_id, new_map=new_map, timings_ms=timings)
+
+    def _need_keyframe(self, T_world_cam: np.ndarray, n_tracked: int) -> bool:
+        cfg = self.cfg
+        T_rel = inv_se3(self.keyframes[-1].T_world_cam) @ T_world_cam
+        return (
+            self._frames_since_kf >= cfg.kf_max_frames
+            or n_tracked < cfg.kf_min_tracked_ratio * (self._ref_tracked or 0)
+            or np.linalg.norm(T_rel[:3, 3]) > cfg.kf_min_translation_m
+            or rotation_angle_deg(T_rel[:3, :3]) > cfg.kf_max_rotation_deg
+        )
+
+    def _insert_keyframe(self, index, timestamp_s, rgb, feats: Features, T_world_cam, matches: _Matches) -> int:
+        """Fuse depth of matched points, create points from unmatched keypoints with depth, cull."""
+        cfg, mp = self.cfg, self.map
+        kf_id = len(self.keyframes)
+        point_ids = np.full(len(feats), -1, np.int64)
+        point_ids[matches.kp] = matches.pt
+
+        # Fuse new depth measurements of matched points (inverse-variance weighted mean).
+        has_d = feats.has_depth[matches.kp]
+        kp, pt = matches.kp[has_d], matches.pt[has_d]
+        if len(kp):
+            z = feats.depth_m[kp].astype(np.float64)
+            w_new = 1.0 / (cfg.depth_sigma_per_m2 * z ** 2) ** 2
+            x_new = transform(T_world_cam, feats.xyz_cam[kp])
+            sigma = cfg.depth_sigma_per_m2 * z ** 2
+            agree = np.linalg.norm(x_new - mp.xyz[pt], axis=1) < 3 * sigma + 0.01 * z
+            kp, pt, w_new, x_new = kp[agree], pt[agree], w_new[agree], x_new[agree]
+            w_old = mp.weight[pt]
+            mp.xyz[pt] = (mp.xyz[pt] * w_old[:, None] + x_new * w_new[:, None]) / (w_old + w_new)[:, None]
+            mp.weight[pt] = w_old + w_new
+        mp.desc[matches.pt] = feats.desc[matches.kp]
+        mp.last_kf[matches.pt] = kf_id
+
+        # New points from unmatched keypoints with valid depth, nearest first.
+        new = np.nonzero((point_ids < 0) & feats.has_depth)[0]
+        new = new[np.argsort(feats.depth_m[new])][: cfg.max_new_points_per_kf]
+        if len(new):
+            z = feats.depth_m[new].astype(np.float64)
+            uvr = np.rint(feats.uv_raw[new]).astype(int)
+            color = rgb[np.clip(uvr[:, 1], 0, rgb.shape[0] - 1), np.clip(uvr[:, 0], 0, rgb.shape[1] - 1)]
+            point_ids[new] = mp.add(transform(T_world_cam, feats.xyz_cam[new]), feats.desc[new],
+                                    1.0 / (cfg.depth_sigma_per_m2 * z ** 2) ** 2, kf_id, color)
+
+        # Cull points that are rarely found where they should be visible.
+        judged = mp.n_visible >= cfg.cull_min_visible
+        mp.alive &= ~(judged & (mp.n_found < cfg.cull_min_found_ratio * mp.n_visible))
+
+        self.keyframes.append(Keyframe(kf_id, index, timestamp_s, T_world_cam.copy(), feats, point_ids))
+        self._ref_tracked = None
+        self._frames_since_kf = 0
+        return kf_id
+
+    # ----------------------------------------------------------------- back-end seam
+    def apply_correction(self, T_world_kf: dict[int, np.ndarray]) -> None:
+        """Move keyframes to optimised poses; their map points and the tracking state follow.
+
+        T_world_kf: keyframe id -> corrected (4, 4) float64 pose. Each map point moves rigidly with
+        its reference keyframe; the last tracked pose moves with the newest keyframe, so tracking
+        continues from the corrected pose without a jump.
+        """
+        if not T_world_kf:
+            return
+        deltas = {}
+        for kf_id, T_new in T_world_kf.items():
+            kf = self.keyframes[kf_id]
+            deltas[kf_id] = T_new @ inv_se3(kf.T_world_cam)
+            kf.T_world_cam = T_new.copy()
+        mp = self.map
+        for kf_id, D in deltas.items():
+            sel = mp.ref_kf == kf_id
+            if sel.any():
+                mp.xyz[sel] = transform(D, mp.xyz[sel])
+        last = self.keyframes[-1].id
+        if last in deltas and self._T_last is not None:
+            self._T_last = deltas[last] @ self._T_last
+
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1000.0
