@@ -43,7 +43,7 @@ def _exp_se3(xi: np.ndarray) -> np.ndarray:
 
 
 def refine_pose(T_cam_world: np.ndarray, xyz_world: np.ndarray, uv: np.ndarray, depth_m: np.ndarray,
-                K: np.ndarray, bf: float, sigma_px: float | np.ndarray = 1.0, rounds: int = 4, iters: int = 10) -> tuple[np.ndarray, np.ndarray]:
+                K: np.ndarray, bf: float, sigma_px: float | np.ndarray = 1.0, rounds: int = 3, iters: int = 5) -> tuple[np.ndarray, np.ndarray]:
     """Refine a camera pose on the reprojection of known 3D points.
 
     T_cam_world: (4, 4) float64 initial pose. xyz_world: (N, 3) float64 metres, world frame.
@@ -83,14 +83,16 @@ def refine_pose(T_cam_world: np.ndarray, xyz_world: np.ndarray, uv: np.ndarray, 
             delta = np.where(stereo[ok], np.sqrt(_CHI2_STEREO), np.sqrt(_CHI2_MONO))
             rn = np.sqrt(chi2)
             w = np.where(rn <= delta, 1.0, delta / np.maximum(rn, 1e-12)) * inv_s2
-            H = np.einsum("n,nij,nik->jk", w, J, J)
-            g = np.einsum("n,nij,ni->j", w, J, e)
+            Jf = J.reshape(-1, 6)
+            Jw = Jf * np.repeat(w, 3)[:, None]
+            H = Jw.T @ Jf
+            g = Jw.T @ e.reshape(-1)
             try:
                 dx = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
             except np.linalg.LinAlgError:
                 break
             T = _exp_se3(dx) @ T
-            if np.linalg.norm(dx) < 1e-8:
+            if np.linalg.norm(dx) < 1e-6:
                 break
         # Re-classify every point (outliers can return) with the chi-square test.
         p = transform(T, xyz_world)

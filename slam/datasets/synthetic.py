@@ -89,7 +89,8 @@ class SyntheticScene(Dataset):
     Each frame carries exact ``depth_m`` and ``annotations``: ``boxes_xyxy`` (K, 4) float32 pixel
     edges [x0, y0, x1, y1) of the objects with at least ``min_box_pixels`` visible pixels,
     ``labels`` list of K class names, ``instance_ids`` (K,) int32 and ``instance_mask`` (H, W)
-    int32 (0 = room, else the instance id).
+    int32 (0 = room, else the instance id). Frames are rendered on demand (about 20 ms at 640x480);
+    the texture atlas (about 40 MB) is built on the first render, in about 1 s.
     """
 
     has_depth = True

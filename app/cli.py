@@ -1,0 +1,242 @@
+"""The ``semslam`` command line. One verb per task; heavy imports happen inside commands."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Monocular semantic SLAM: depth-fed ORB tracking, semantic map, learned loops, rerun.")
+
+
+class DepthChoice(str, Enum):
+    sensor = "sensor"
+    stereo = "stereo"
+    net = "net"
+
+
+def _version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        typer.echo(f"semslam {version('semslam')}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="Log INFO messages to the terminal."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    handler = logging.StreamHandler()
+    handler.setLevel(logging.INFO if verbose else logging.WARNING)
+    handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    root.setLevel(logging.INFO)
+
+
+def _parse_options(opts: list[str]) -> dict:
+    import yaml
+
+    from slam.errors import ConfigError
+
+    out = {}
+    for o in opts:
+        if "=" not in o:
+            raise ConfigError(f"--opt {o!r}: expected KEY=VALUE")
+        k, v = o.split("=", 1)
+        out[k.strip()] = yaml.safe_load(v)
+    return out
+
+
+def _print_summary(summary) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title="semslam run" + (" (interrupted)" if summary.interrupted else ""), show_header=False)
+    t.add_row("results", str(summary.run_dir))
+    t.add_row("frames", str(summary.n_frames))
+    t.add_row("keyframes", str(summary.n_keyframes))
+    t.add_row("map points", str(summary.n_map_points))
+    t.add_row("lost frames", str(summary.n_lost))
+    t.add_row("fps", f"{summary.fps:.1f}")
+    m = (summary.metrics or {}).get("trajectory")
+    if m:
+        t.add_row("ATE SE(3) rmse", f"{m['ate_se3']['rmse']:.4f} m")
+        t.add_row("ATE Sim(3) rmse", f"{m['ate_sim3']['rmse']:.4f} m (scale {m['ate_sim3']['scale']:.4f})")
+        t.add_row("RPE trans / rot", f"{m['rpe_trans']['rmse']:.4f} m / {m['rpe_rot']['rmse']:.3f} deg per frame")
+        t.add_row("path length", f"{m['path_length_m']:.2f} m")
+    ms = summary.timings_ms
+    if ms:
+        t.add_row("ms per frame", "  ".join(f"{k} {v:.1f}" for k, v in ms.items() if v >= 0.05))
+    Console().print(t)
+
+
+@app.command()
+def run(
+    dataloader: str = typer.Argument(..., help="Dataset loader (see `semslam datasets`)."),
+    path: Optional[Path] = typer.Argument(None, help="Dataset path."),
+    sequence: Optional[str] = typer.Option(None, "--sequence", "-s", help="Sequence (KITTI: 00..21)."),
+    depth: Optional[DepthChoice] = typer.Option(None, "--depth", help="Depth source: sensor, stereo or net."),
+    depth_weights: Optional[Path] = typer.Option(None, "--depth-weights", help="Depth network weights (--depth net)."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config overriding the defaults."),
+    n_frames: Optional[int] = typer.Option(None, "--n-frames", "-n", help="Process at most this many frames."),
+    start: Optional[int] = typer.Option(None, "--start", help="First frame index."),
+    out_dir: Optional[Path] = typer.Option(None, "--out-dir", "-o", help="Results root folder."),
+    opt: list[str] = typer.Option([], "--opt", help="Loader option KEY=VALUE (repeatable), e.g. camera=fr1."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """Run SLAM on a dataset and write a results folder."""
+    from app.config import load_config
+    from app.pipeline import Pipeline
+
+    over: dict = {"dataset": {"loader": dataloader, "path": str(path) if path else None}}
+    if sequence is not None:
+        over["dataset"]["sequence"] = sequence
+    if opt:
+        over["dataset"]["options"] = _parse_options(opt)
+    if n_frames is not None:
+        over["dataset"]["n_frames"] = n_frames
+    if start is not None:
+        over["dataset"]["start"] = start
+    if depth is not None or depth_weights is not None:
+        over["slam"] = {"depth": {}}
+        if depth is not None:
+            over["slam"]["depth"]["source"] = depth.value
+        if depth_weights is not None:
+            over["slam"]["depth"]["weights"] = str(depth_weights)
+    if out_dir is not None:
+        over["output"] = {"out_dir": str(out_dir)}
+    cfg = load_config(config, over)
+    summary = Pipeline(cfg).run(progress=progress)
+    _print_summary(summary)
+    if summary.interrupted:
+        raise typer.Exit(130)
+
+
+@app.command()
+def demo(
+    n_frames: int = typer.Option(300, "--n-frames", "-n", help="Frames of the synthetic loop."),
+    out_dir: Path = typer.Option(Path("results"), "--out-dir", "-o", help="Results root folder."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+) -> None:
+    """The whole pipeline on the built-in synthetic room loop (sensor depth = exact synthetic depth)."""
+    from app.config import load_config
+    from app.pipeline import Pipeline
+
+    cfg = load_config(None, {"dataset": {"loader": "synthetic", "options": {"n_frames": n_frames}},
+                             "slam": {"depth": {"source": "sensor"}}, "output": {"out_dir": str(out_dir)}})
+    summary = Pipeline(cfg).run(progress=progress)
+    _print_summary(summary)
+
+
+@app.command("eval")
+def eval_cmd(
+    result_dir: Path = typer.Argument(..., help="A results folder (or its `latest` link)."),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="Ground truth in TUM format (default: gt_tum.txt of the run)."),
+    max_dt_s: float = typer.Option(0.01, "--max-dt", help="Timestamp association tolerance (s)."),
+) -> None:
+    """Evaluate a run's trajectory: ATE (SE(3), Sim(3)), RPE, KITTI drift. Writes eval.json."""
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from slam.errors import EvaluationError
+    from slam.metrics import evaluate, read_tum
+
+    est_file = result_dir / "poses_tum.txt" if result_dir.is_dir() else result_dir
+    gt_file = gt or (result_dir / "gt_tum.txt")
+    if not est_file.is_file():
+        raise EvaluationError(f"{est_file}: no trajectory; expected a results folder with poses_tum.txt or a TUM file")
+    if not gt_file.is_file():
+        raise EvaluationError(f"{gt_file}: no ground truth; pass --gt FILE (TUM format)")
+    t_e, P_e = read_tum(est_file)
+    t_g, P_g = read_tum(gt_file)
+    m = evaluate(t_e, P_e, t_g, P_g, max_dt_s=max_dt_s)
+    if result_dir.is_dir():
+        (result_dir / "eval.json").write_text(json.dumps(m, indent=2))
+    t = Table(title=f"eval {est_file}", show_header=False)
+    t.add_row("poses matched", str(m["n_matched"]))
+    t.add_row("ATE SE(3) rmse", f"{m['ate_se3']['rmse']:.6f} m")
+    t.add_row("ATE Sim(3) rmse", f"{m['ate_sim3']['rmse']:.6f} m (scale {m['ate_sim3']['scale']:.6f})")
+    t.add_row("RPE trans rmse", f"{m['rpe_trans']['rmse']:.6f} m (delta 1 frame)")
+    t.add_row("RPE rot rmse", f"{m['rpe_rot']['rmse']:.6f} deg (delta 1 frame)")
+    if m.get("rpe_trans_10m_percent"):
+        t.add_row("rel. translation error / 10 m", f"{m['rpe_trans_10m_percent']['rmse']:.3f} %")
+    for key in ("kitti_drift", "kitti_drift_short"):
+        d = m.get(key)
+        if d and d.get("n_segments"):
+            t.add_row(f"{key} ({', '.join(str(int(x)) for x in d['lengths_m'])} m)",
+                      f"t_rel {d['t_rel_percent']:.3f} %  r_rel {d['r_rel_deg_per_100m']:.3f} deg/100m")
+    t.add_row("path length (gt)", f"{m['path_length_m']:.3f} m")
+    Console().print(t)
+
+
+@app.command()
+def datasets() -> None:
+    """List the dataset loaders."""
+    from slam.datasets import available_datasets
+
+    for name, cls in available_datasets().items():
+        doc = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
+        typer.echo(f"{name:10s} {doc}")
+
+
+@app.command("dump-config")
+def dump_config_cmd(config: Optional[Path] = typer.Option(None, "--config", "-c", help="Show this file resolved over the defaults.")) -> None:
+    """Print the default (or resolved) run configuration as YAML."""
+    from app.config import dump_config, load_config
+
+    typer.echo(dump_config(load_config(config)), nl=False)
+
+
+bench_app = typer.Typer(help="Benchmarks that print figures.", no_args_is_help=True)
+app.add_typer(bench_app, name="bench")
+
+
+@bench_app.command("tracking")
+def bench_tracking(
+    path: Path = typer.Argument(Path("../shared/data/kitti_odometry_07_f0000-0159"), help="KITTI root."),
+    sequence: str = typer.Option("07", "--sequence", "-s"),
+    n_frames: int = typer.Option(60, "--n-frames", "-n"),
+    depth: DepthChoice = typer.Option(DepthChoice.stereo, "--depth", help="Depth source for the tracked run (stereo needs a pair; else sensor)."),
+) -> None:
+    """Per-module ms per frame, and tracking time against ORB extraction + one descriptor match."""
+    from app.bench import bench_tracking as run_bench
+
+    run_bench(path, sequence, n_frames, depth.value)
+
+
+@bench_app.command("frontend")
+def bench_frontend(
+    path: Path = typer.Argument(Path("../shared/data/kitti_odometry_06_f0000-0050_stereo"), help="KITTI stereo root."),
+    sequence: str = typer.Option("06", "--sequence", "-s"),
+) -> None:
+    """The frontend against frame-to-frame PnP odometry on the same stereo frames (ATE, drift)."""
+    from app.bench import bench_frontend as run_bench
+
+    run_bench(path, sequence)
+
+
+def main() -> None:
+    from slam.errors import SemslamError
+
+    try:
+        app()
+    except SemslamError as e:
+        typer.echo(f"semslam: error: {e}", err=True)
+        sys.exit(2)
+    except KeyboardInterrupt:
+        typer.echo("semslam: interrupted", err=True)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

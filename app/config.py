@@ -1,0 +1,94 @@
+"""Run configuration: defaults in code (pydantic), overridden by YAML, then by command-line flags.
+
+Unknown keys are errors so a typo fails loudly. Every run writes its resolved config.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from slam.errors import ConfigError
+from slam.system import SlamConfig
+
+
+class DatasetConfig(BaseModel):
+    """Which data to run on."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    loader: str = "synthetic"
+    """Dataset loader name (``semslam datasets`` lists them)."""
+    path: str | None = None
+    """Dataset path (not needed by ``synthetic``)."""
+    sequence: str | None = None
+    """Sequence inside the dataset (KITTI ``07``), when the loader needs one."""
+    options: dict[str, Any] = Field(default_factory=dict)
+    """Loader-specific options (e.g. ``camera: fr1`` for TUM, ``n_frames`` for synthetic)."""
+    start: int = Field(0, ge=0)
+    """First frame to process."""
+    n_frames: int | None = Field(None, ge=1)
+    """Number of frames to process (all when unset)."""
+
+
+class OutputConfig(BaseModel):
+    """Where and what a run writes."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    out_dir: str = "results"
+    """Root of the results folders: ``<out_dir>/<dataset>-<sequence>/<timestamp>/``."""
+    map_every_n_keyframes: int = Field(10, ge=1)
+    """Rewrite ``map_points.npz`` every this-many keyframes (and at the end)."""
+
+
+class RunConfig(BaseModel):
+    """Everything ``semslam run`` uses."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    dataset: DatasetConfig = DatasetConfig()
+    """Input data."""
+    slam: SlamConfig = SlamConfig()
+    """Geometric core: depth source and frontend."""
+    output: OutputConfig = OutputConfig()
+    """Results folder."""
+
+
+def _deep_update(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = _deep_update(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "options" else v
+    return out
+
+
+def load_config(path: str | Path | None = None, overrides: dict | None = None) -> RunConfig:
+    """Defaults <- YAML file ``path`` <- ``overrides`` (nested dict), validated."""
+    data: dict = RunConfig().model_dump()
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"{p}: config file not found")
+        try:
+            y = yaml.safe_load(p.read_text()) or {}
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{p}: does not parse as YAML ({str(e).splitlines()[0]})") from None
+        if not isinstance(y, dict):
+            raise ConfigError(f"{p}: expected a mapping at the top level")
+        data = _deep_update(data, y)
+    if overrides:
+        data = _deep_update(data, overrides)
+    try:
+        return RunConfig.model_validate(data)
+    except ValidationError as e:
+        err = e.errors()[0]
+        where = ".".join(str(x) for x in err["loc"])
+        src = f"{path}: " if path else ""
+        raise ConfigError(f"{src}{where}: {err['msg']}") from None
+
+
+def dump_config(cfg: RunConfig) -> str:
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
