@@ -26,3 +26,15 @@ class TrackingLost(SemslamError):
 
 class EvaluationError(SemslamError):
     """Trajectories cannot be evaluated (missing files, too few poses, no association)."""
+
+
+class PoseGraphError(SemslamError):
+    """The pose graph cannot be built, solved, read or written (unknown keyframe, bad g2o file, ...)."""
+
+
+class DetectorError(SemslamError):
+    """An object detector cannot be built or run (unknown name, missing weights, bad model file)."""
+
+
+class ExportError(SemslamError):
+    """A results folder cannot be exported (missing files, unknown format, unreadable map)."""

@@ -191,6 +191,7 @@ class Frontend:
         self.keyframes: list[Keyframe] = []
         self._T_last: np.ndarray | None = None
         self._velocity = np.eye(4)
+        self._velocity_known = False
         self._lost_count = 0
         self._ref_tracked: int | None = None
         self._frames_since_kf = 0
@@ -210,7 +211,15 @@ class Frontend:
             return self._start_map(index, timestamp_s, rgb, feats, np.eye(4), timings, new_map=False)
 
         T_pred = self._T_last @ self._velocity
-        result = self._track_local_map(feats, T_pred, timings)
+        if self._velocity_known:
+            result = self._track_local_map(feats, T_pred, timings)
+        else:
+            # No motion model yet (just after a map start or a relocalisation): get a first pose from
+            # descriptor matching without a prior, as ORB-SLAM2's TrackReferenceKeyFrame does.
+            t0 = time.perf_counter()
+            first = self._relocalize(feats)
+            timings["matching"] = _ms(t0)
+            result = None if first is None else self._track_local_map(feats, first[0], timings, skip_first_pass=True)
         state = "OK"
         if result is None:
             t0 = time.perf_counter()
@@ -223,6 +232,7 @@ class Frontend:
         T_world_cam, matches, n_matches = result
         self._lost_count = 0
         self._velocity = inv_se3(self._T_last) @ T_world_cam
+        self._velocity_known = state == "OK"
         self._T_last = T_world_cam
         tracked = np.zeros(len(feats), bool)
         tracked[matches.kp] = True
@@ -239,10 +249,19 @@ class Frontend:
         return frame
 
     # ----------------------------------------------------------------- tracking
-    def _track_local_map(self, feats: Features, T_pred: np.ndarray, timings: dict) -> tuple[np.ndarray, _Matches, int] | None:
-        """Projection matching + PnP RANSAC + refinement; None when too few inliers."""
+    def _track_local_map(self, feats: Features, T_pred: np.ndarray, timings: dict,
+                         skip_first_pass: bool = False) -> tuple[np.ndarray, _Matches, int] | None:
+        """Projection matching + PnP RANSAC + refinement; None when too few inliers.
+
+        ``skip_first_pass``: ``T_pred`` is already a measured pose; go straight to the tight second pass.
+        """
         cfg = self.cfg
         local = self._local_point_ids()
+        if skip_first_pass:
+            T_cw = inv_se3(T_pred)
+            timings.setdefault("matching", 0.0)
+            timings.setdefault("refine", 0.0)
+            return self._second_pass(feats, local, T_cw, timings)
         t0 = time.perf_counter()
         matches, visible = self._match_by_projection(feats, local, T_pred, cfg.match_radius_px)
         timings["matching"] = _ms(t0)
@@ -267,7 +286,11 @@ class Frontend:
         T_cw, _ = self._refine_robust(rvec_tvec_to_T(rvec, tvec), matches.pt[inl], feats, matches.kp[inl])
         timings["refine"] = _ms(t0)
 
-        # Second pass: more matches with a tight radius around the refined projections.
+        return self._second_pass(feats, local, T_cw, timings)
+
+    def _second_pass(self, feats: Features, local: np.ndarray, T_cw: np.ndarray, timings: dict) -> tuple[np.ndarray, _Matches, int] | None:
+        """More matches with a tight radius around the projections under ``T_cw``, then refinement."""
+        cfg = self.cfg
         t0 = time.perf_counter()
         matches, visible = self._match_by_projection(feats, local, inv_se3(T_cw), cfg.refine_radius_px)
         timings["matching"] += _ms(t0)
@@ -388,6 +411,7 @@ class Frontend:
             log.warning("frame %d: starting a new map after %d lost frames", index, self._lost_count)
         self._T_last = T_world_cam
         self._velocity = np.eye(4)
+        self._velocity_known = False
         self._lost_count = 0
         kf_id = self._insert_keyframe(index, timestamp_s, rgb, feats, T_world_cam, _Matches(np.zeros(0, np.int64), np.zeros(0, np.int64)))
         return FrameResult(index, timestamp_s, T_world_cam, "INIT", 0, 0, feats.uv, np.zeros(len(feats), bool),

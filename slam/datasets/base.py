@@ -50,7 +50,16 @@ def build_dataset(name: str, path: str | Path | None, sequence: str | None = Non
     loaders = available_datasets()
     if name not in loaders:
         raise DatasetError(f"unknown dataset loader {name!r}; expected one of {', '.join(loaders)}")
-    return loaders[name](path, sequence=sequence, **options)
+    import inspect
+
+    cls = loaders[name]
+    params = inspect.signature(cls.__init__).parameters
+    if not any(p.kind is p.VAR_KEYWORD for p in params.values()):
+        unknown = sorted(set(options) - set(params))
+        if unknown:
+            allowed = [k for k in params if k not in ("self", "path", "sequence")]
+            raise DatasetError(f"dataset {name!r}: unknown option(s) {', '.join(unknown)}; expected {', '.join(allowed) or 'none'}")
+    return cls(path, sequence=sequence, **options)
 
 
 class Dataset(ABC):

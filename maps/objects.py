@@ -1,0 +1,215 @@
+"""Object instances: labelled map points of one class clustered in 3D, with an oriented box.
+
+Points of a class are linked when they are closer than ``cluster_radius_m`` and (optionally) were
+co-observed: both fell inside the same detection of some keyframe. The connected components with
+enough points are the instances. Clustering is redone from the current point positions whenever
+labels change or poses are corrected, and instance ids are kept across reclusterings by point
+overlap, so an object seen again keeps its id and two instances that grow together merge (the
+older id survives). Boxes are computed from the current positions each time they are asked for,
+so they follow pose-graph corrections.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+log = logging.getLogger(__name__)
+
+
+class ObjectsConfig(BaseModel):
+    """Instance clustering and boxes."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    cluster_radius_m: float = Field(0.2, gt=0)
+    """Two labelled points of a class are neighbours closer than this."""
+    require_coobservation: bool = True
+    """Neighbours are linked only if they fell inside the same detection of at least one keyframe."""
+    min_points: int = Field(12, ge=1)
+    """Components with fewer points are not instances."""
+    box_quantile: float = Field(0.02, ge=0, lt=0.5)
+    """Box extents along the principal axes span these quantiles of the points (0 = min/max)."""
+    upright_axis: tuple[float, float, float] | None = None
+    """World direction of "up" when known: boxes then rotate about it only (yaw); None = full PCA."""
+    keep_overlap: float = Field(0.3, gt=0, le=1)
+    """A new component keeps an old instance's id when at least this fraction of the smaller of the
+    two is shared."""
+
+
+@dataclass
+class ObjectInstance:
+    """One object of the map.
+
+    center_world: (3,) float64 metres. size_m: (3,) float64 box extents along the columns of
+    R_world_obj (3, 3) float64. point_ids: (N,) int64 map points. keyframe_ids: keyframes whose
+    detections of this class contain its points. score: mean score of those detections;
+    label_confidence: mean fused probability of the class over its points.
+    """
+
+    instance_id: int
+    class_name: str
+    score: float
+    label_confidence: float
+    center_world: np.ndarray
+    size_m: np.ndarray
+    R_world_obj: np.ndarray
+    point_ids: np.ndarray
+    keyframe_ids: list[int] = field(default_factory=list)
+
+    @property
+    def n_points(self) -> int:
+        return len(self.point_ids)
+
+    def to_json(self) -> dict:
+        """The ``objects.json`` record (see ``maps.export.ObjectRecord``)."""
+        return {
+            "instance_id": int(self.instance_id),
+            "class": self.class_name,
+            "score": round(float(self.score), 4),
+            "label_confidence": round(float(self.label_confidence), 4),
+            "center_world": [float(v) for v in self.center_world],
+            "size_m": [float(v) for v in self.size_m],
+            "R_world_obj": [[float(v) for v in row] for row in self.R_world_obj],
+            "n_points": int(self.n_points),
+            "keyframes": [int(k) for k in self.keyframe_ids],
+        }
+
+
+def oriented_box(xyz: np.ndarray, quantile: float = 0.0, up: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Oriented box of a point set by principal axes.
+
+    xyz: (N, 3) float64 metres. quantile: extents span [q, 1 - q] quantiles along each axis (robust
+    to a few stray points). up: (3,) unit vector; when given the box is upright (one axis along
+    ``up``, the others by PCA in the plane orthogonal to it). Returns center (3,), size (3,) and
+    R (3, 3) whose columns are the box axes (right-handed, sorted by decreasing spread when free).
+    """
+    xyz = np.asarray(xyz, np.float64)
+    mean = xyz.mean(axis=0)
+    d = xyz - mean
+    if up is not None:
+        u = np.asarray(up, np.float64) / np.linalg.norm(up)
+        flat = d - np.outer(d @ u, u)
+        w, V = np.linalg.eigh(flat.T @ flat)
+        a = V[:, np.argmax(w)]
+        a = a - (a @ u) * u
+        a /= np.linalg.norm(a)
+        R = np.stack([a, np.cross(u, a), u], axis=1)
+    else:
+        w, V = np.linalg.eigh(d.T @ d)
+        R = V[:, ::-1].copy()
+        if np.linalg.det(R) < 0:
+            R[:, 2] *= -1
+    local = d @ R
+    lo = np.quantile(local, quantile, axis=0) if quantile > 0 else local.min(axis=0)
+    hi = np.quantile(local, 1 - quantile, axis=0) if quantile > 0 else local.max(axis=0)
+    return mean + R @ ((lo + hi) / 2), hi - lo, R
+
+
+class ObjectMap:
+    """Instances over the labelled points of a ``SemanticMap`` (which calls ``recluster``)."""
+
+    def __init__(self, cfg: ObjectsConfig):
+        self.cfg = cfg
+        self._members: dict[int, np.ndarray] = {}  # instance id -> point ids
+        self._class: dict[int, str] = {}
+        self._next_id = 1
+        self.merged: list[tuple[int, int]] = []
+        """(absorbed id, surviving id) pairs, in the order the merges happened."""
+
+    @property
+    def instance_ids(self) -> list[int]:
+        return sorted(self._members)
+
+    def point_instance(self, n_points: int) -> np.ndarray:
+        """(n_points,) int64 instance id of every map point, -1 for none."""
+        out = np.full(n_points, -1, np.int64)
+        for k, pts in self._members.items():
+            out[pts[pts < n_points]] = k
+        return out
+
+    def recluster(self, xyz: np.ndarray, labels: np.ndarray, label_names: list[str], usable: np.ndarray,
+                  obs_point: np.ndarray, obs_det: np.ndarray, det_label: np.ndarray) -> None:
+        """Cluster labelled points per class and carry instance ids over by overlap.
+
+        xyz: (M, 3) float64 world metres of every map point. labels: (M,) int64 index into
+        ``label_names`` (0 = background). usable: (M,) bool points that may join an instance (alive).
+        obs_point, obs_det: (P,) int64 pairs "point fell inside detection" (global detection ids);
+        det_label: (D,) int64 label index of each detection.
+        """
+        cfg = self.cfg
+        old = self.point_instance(len(xyz))
+        new_members: dict[int, np.ndarray] = {}
+        new_class: dict[int, str] = {}
+        for c in np.unique(labels[usable & (labels > 0)]):
+            pts = np.nonzero(usable & (labels == c))[0]
+            if len(pts) < cfg.min_points:
+                continue
+            comps = self._components(xyz[pts], pts, obs_point, obs_det, det_label == c)
+            groups = [pts[comps == k] for k in np.unique(comps)]
+            groups = sorted((g for g in groups if len(g) >= cfg.min_points), key=len, reverse=True)
+            for g in groups:
+                k = self._inherit_id(g, old, new_members, label_names[c])
+                new_members[k] = g
+                new_class[k] = label_names[c]
+        self._members, self._class = new_members, new_class
+
+    def _components(self, xyz: np.ndarray, pts: np.ndarray, obs_point, obs_det, det_of_class) -> np.ndarray:
+        n = len(pts)
+        pairs = cKDTree(xyz).query_pairs(self.cfg.cluster_radius_m, output_type="ndarray")
+        if len(pairs) and self.cfg.require_coobservation:
+            # Point x detection incidence of this class; neighbours must share a detection.
+            local = np.full(int(pts.max()) + 1, -1, np.int64)
+            local[pts] = np.arange(n)
+            sel = (obs_point <= pts.max()) & (local[np.minimum(obs_point, pts.max())] >= 0) & det_of_class[obs_det]
+            rows, cols = local[obs_point[sel]], obs_det[sel]
+            A = csr_matrix((np.ones(len(rows), np.float32), (rows, cols)), shape=(n, len(det_of_class)))
+            A.data[:] = 1.0
+            shared = np.asarray(A[pairs[:, 0]].multiply(A[pairs[:, 1]]).sum(axis=1)).reshape(-1) > 0
+            pairs = pairs[shared]
+        g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else coo_matrix((n, n))
+        return connected_components(g, directed=False)[1]
+
+    def _inherit_id(self, group: np.ndarray, old: np.ndarray, taken: dict, class_name: str) -> int:
+        prev = old[group]
+        prev = prev[prev >= 0]
+        cands = []
+        if len(prev):
+            ids, counts = np.unique(prev, return_counts=True)
+            for k, cnt in zip(ids, counts):
+                k = int(k)
+                if self._class.get(k) == class_name and cnt >= self.cfg.keep_overlap * min(len(group), len(self._members[k])):
+                    cands.append(k)
+        free = sorted(k for k in cands if k not in taken)
+        if free:
+            keep = free[0]  # the oldest id survives a merge
+            for k in free[1:]:
+                self.merged.append((k, keep))
+                log.info("object %d (%s) merged into %d", k, class_name, keep)
+            return keep
+        k = self._next_id
+        self._next_id += 1
+        return k
+
+    def instances(self, xyz: np.ndarray, probs_of: callable, det_info: callable) -> list[ObjectInstance]:
+        """Instances with boxes from the current positions ``xyz`` (M, 3).
+
+        probs_of(point_ids, class_name) -> (N,) fused probabilities; det_info(point_ids, class_name)
+        -> (mean detection score, keyframe ids).
+        """
+        cfg = self.cfg
+        up = None if cfg.upright_axis is None else np.asarray(cfg.upright_axis, np.float64)
+        out = []
+        for k in self.instance_ids:
+            pts = self._members[k]
+            name = self._class[k]
+            center, size, R = oriented_box(xyz[pts], cfg.box_quantile, up)
+            score, kfs = det_info(pts, name)
+            out.append(ObjectInstance(k, name, score, float(np.mean(probs_of(pts, name))), center, size, R, pts.copy(), kfs))
+        return out
