@@ -115,10 +115,13 @@ class RerunViewerConfig(BaseModel):
     """Log the image, keypoints and depth every this-many frames (poses and plots: every frame)."""
     image_max_side_px: int | None = Field(640, ge=16)
     """Downscale images (and depth, keypoints, boxes with them) so the longer side is at most this; None keeps full size."""
-    jpeg_quality: int | None = Field(None, ge=1, le=100)
-    """Log images as JPEG of this quality (smaller files, more CPU); None logs raw pixels."""
+    jpeg_quality: int | None = Field(85, ge=1, le=100)
+    """Log images as JPEG of this quality (about 1 ms and 60 KB for 640x480); None logs raw pixels (900 KB)."""
     log_depth: bool = True
     """Log the depth image used by tracking."""
+    depth_png: bool = True
+    """Log depth as a 16-bit PNG of millimetres (lossless to 1 mm, clipped at 65.5 m; about 6 ms and 70 KB
+    for 640x480); False logs raw float32 metres (1.2 MB)."""
     map_every_n_keyframes: int = Field(1, ge=1)
     """Re-log the whole map every this-many keyframes (and after every correction)."""
     max_map_points: int | None = Field(300_000, ge=1)
@@ -483,7 +486,13 @@ class RerunViewer:
         colors = np.where(tracked[:, None], _TRACKED_RGB, _UNTRACKED_RGB)
         rec.log("world/camera/keypoints", rr.Points2D((uv + 0.5) * s - 0.5, colors=colors, radii=rr.Radius.ui_points(2.5), draw_order=20.0))
         if self.cfg.log_depth and depth_m is not None:
-            rec.log("world/camera/depth", rr.DepthImage(self._resize(np.asarray(depth_m, np.float32), cv2.INTER_NEAREST), meter=1.0))
+            depth = self._resize(np.asarray(depth_m, np.float32), cv2.INTER_NEAREST)
+            if self.cfg.depth_png:
+                mm = np.clip(depth * 1000.0 + 0.5, 0, 65535).astype(np.uint16)
+                ok, buf = cv2.imencode(".png", mm, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+                rec.log("world/camera/depth", rr.EncodedDepthImage(buf.tobytes(), media_type="image/png", meter=1000.0))
+            else:
+                rec.log("world/camera/depth", rr.DepthImage(depth, meter=1.0))
         ann = getattr(frame, "annotations", None)
         if self.cfg.show_gt_boxes and ann and "boxes_xyxy" in ann:
             boxes = np.asarray(ann["boxes_xyxy"], np.float32).reshape(-1, 4) * s

@@ -58,6 +58,9 @@ class PairSource(BaseModel):
     """Loader keyword options (e.g. synthetic: n_frames, seed, trajectory)."""
     stride: int = Field(1, ge=1)
     """Use every stride-th frame."""
+    crop_aspect: float | None = None
+    """Centre-crop every image to this width/height ratio before resizing (e.g. 1.333 for KITTI's
+    3.3:1 frames to look like 4:3 test images); None = resize the whole image."""
 
 
 class MetricNetTrainConfig(BaseModel):
@@ -163,6 +166,18 @@ def _balanced(pos: np.ndarray, neg: np.ndarray, cfg: MetricNetTrainConfig, rng: 
     return pairs, labels
 
 
+def _crop_aspect(rgb: np.ndarray, aspect: float | None) -> np.ndarray:
+    """Centre crop of rgb (H, W, 3) to width / height = aspect (no-op for None)."""
+    if aspect is None:
+        return rgb
+    h, w = rgb.shape[:2]
+    if w / h > aspect:
+        cw = int(round(h * aspect))
+        return rgb[:, (w - cw) // 2 : (w - cw) // 2 + cw]
+    ch = int(round(w / aspect))
+    return rgb[(h - ch) // 2 : (h - ch) // 2 + ch]
+
+
 def split_mask(n: int, cfg: MetricNetTrainConfig) -> np.ndarray:
     """(n,) bool, True for validation frames: every ``val_every_k_blocks``-th block of frames."""
     block = np.arange(n) // cfg.val_block_frames
@@ -178,7 +193,7 @@ def load_source(src: PairSource, cfg: MetricNetTrainConfig, rng: np.random.Gener
         if src.path is None:
             raise ConfigError("a gt_matrix pair source needs a path")
         rgbs, gt = load_loop_dataset(src.path)
-        rgbs, gt = rgbs[:: src.stride], gt[:: src.stride, :: src.stride]
+        rgbs, gt = [_crop_aspect(im, src.crop_aspect) for im in rgbs[:: src.stride]], gt[:: src.stride, :: src.stride]
         cand = candidate_mask(len(rgbs), cfg.gt_min_gap)
         val = split_mask(len(rgbs), cfg)
         out = {"rgbs": rgbs}
@@ -193,7 +208,7 @@ def load_source(src: PairSource, cfg: MetricNetTrainConfig, rng: np.random.Gener
     if ds.gt_poses is None:
         raise DatasetError(f"{ds.description}: no ground-truth poses to build pairs from")
     idx = np.arange(0, len(ds), src.stride)
-    rgbs = [ds[int(k)].rgb for k in idx]
+    rgbs = [_crop_aspect(ds[int(k)].rgb, src.crop_aspect) for k in idx]
     poses = ds.gt_poses[idx]
     val = split_mask(len(idx), cfg)
     return {"rgbs": rgbs, "train": pose_pairs(poses, cfg, rng, ~val), "val": pose_pairs(poses, cfg, rng, val)}
@@ -221,7 +236,7 @@ class _PairTrainer:
     """Scores pairs of cached images through the trainable suffix of the trunk."""
 
     def __init__(self, model: MetricNet, start: int, images: torch.Tensor, device: str):
-        self.model = model
+        self.model = model.eval()
         self.start = start
         self.prefix = model.trunk[:start]
         self.suffix = model.trunk[start:]
@@ -243,10 +258,17 @@ class _PairTrainer:
         return self.model.score(desc[inv[:, 0]], desc[inv[:, 1]])
 
     def eval_scores(self, pairs: torch.Tensor, batch: int = 256) -> np.ndarray:
+        """pairs: (K, 2) -> (K,) float32 scores, no gradients, eval mode."""
         self.suffix.eval()
         with torch.no_grad():
             out = [self.scores(pairs[s : s + batch]).cpu() for s in range(0, len(pairs), batch)]
         return torch.cat(out).numpy() if out else np.zeros(0, np.float32)
+
+
+def _validate(trainer: _PairTrainer, pairs: torch.Tensor, labels: np.ndarray) -> tuple[float, float]:
+    """(AP, mean BCE) of the validation pairs."""
+    s = trainer.eval_scores(pairs)
+    return average_precision(s, labels > 0.5), float(bce_loss(torch.from_numpy(s), torch.from_numpy(labels.astype(np.float32))))
 
 
 def bce_loss(scores: torch.Tensor, labels: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
@@ -315,7 +337,7 @@ def train_metricnet(cfg: MetricNetTrainConfig, progress: bool = True) -> Path:
 
     model, opt, sched = build_training(cfg)
     model.to(cfg.device)
-    start_epoch, best_ap, history, bad_epochs = 0, -1.0, [], 0
+    start_epoch, best_ap, best_loss, history, bad_epochs = 0, -1.0, math.inf, [], 0
     if cfg.resume:
         ckpt = torch.load(cfg.resume, map_location="cpu", weights_only=True)
         model.load_state_dict(ckpt["model"])
@@ -323,6 +345,7 @@ def train_metricnet(cfg: MetricNetTrainConfig, progress: bool = True) -> Path:
         sched.load_state_dict(ckpt["lr_scheduler"])
         start_epoch, best_ap, history = ckpt["epoch"] + 1, ckpt["best_val_ap"], ckpt["history"]
         bad_epochs = ckpt["bad_epochs"]
+        best_loss = min((h["val_loss"] for h in history if h["val_ap"] == best_ap), default=math.inf)
         logger.info("resumed from %s at epoch %d (best val AP %.4f)", cfg.resume, start_epoch, best_ap)
 
     images = images_to_tensor(rgbs, cfg.input_hw)
@@ -333,9 +356,9 @@ def train_metricnet(cfg: MetricNetTrainConfig, progress: bool = True) -> Path:
     vy = val_labels if has_val else train_labels
 
     if start_epoch == 0:
-        ap0 = average_precision(trainer.eval_scores(vp), vy > 0.5)
-        history.append({"epoch": -1, "train_loss": float("nan"), "val_ap": ap0, "lr": cfg.lr, "seconds": 0.0})
-        best_ap = ap0
+        ap0, loss0 = _validate(trainer, vp, vy)
+        history.append({"epoch": -1, "train_loss": float("nan"), "val_ap": ap0, "val_loss": loss0, "lr": cfg.lr, "seconds": 0.0})
+        best_ap, best_loss = ap0, loss0
         torch.save(_checkpoint(model, opt, sched, -1, cfg, best_ap, 0, history), out_dir / "best.pt")
         logger.info("before training: val AP %.4f", ap0)
 
@@ -356,15 +379,18 @@ def train_metricnet(cfg: MetricNetTrainConfig, progress: bool = True) -> Path:
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-                losses.append(float(loss))
+                losses.append(loss.item())
                 bar.update(task, advance=1, description=f"epoch {epoch + 1}/{cfg.epochs} loss {np.mean(losses):.4f}")
             sched.step()
-            ap = average_precision(trainer.eval_scores(vp), vy > 0.5)
-            history.append({"epoch": epoch, "train_loss": float(np.mean(losses)), "val_ap": ap, "lr": opt.param_groups[0]["lr"], "seconds": time.perf_counter() - t0})
-            logger.info("epoch %d: loss %.4f, val AP %.4f", epoch, history[-1]["train_loss"], ap)
-            improved = ap > best_ap
+            ap, val_loss = _validate(trainer, vp, vy)
+            history.append(
+                {"epoch": epoch, "train_loss": float(np.mean(losses)), "val_ap": ap, "val_loss": val_loss, "lr": opt.param_groups[0]["lr"], "seconds": time.perf_counter() - t0}
+            )
+            logger.info("epoch %d: loss %.4f, val AP %.4f, val loss %.4f", epoch, history[-1]["train_loss"], ap, val_loss)
+            # Better AP wins; an equal AP (it saturates at 1 on easy pairs) is broken by the val loss.
+            improved = ap > best_ap or (ap == best_ap and val_loss < best_loss)
             if improved:
-                best_ap, bad_epochs = ap, 0
+                best_ap, best_loss, bad_epochs = ap, val_loss, 0
             else:
                 bad_epochs += 1
             ckpt = _checkpoint(model, opt, sched, epoch, cfg, best_ap, bad_epochs, history)

@@ -75,6 +75,8 @@ class PoseGraphConfig(BaseModel):
     """After optimisation a loop whose Gaussian chi-square exceeds this quantile (6 dof, 7 in sim3) is pruned."""
     prune_loops: bool = True
     """Remove inconsistent loops after each full solve (chi-square test above)."""
+    graduated_widths: tuple[float, ...] = (1000.0, 100.0, 10.0)
+    """Kernel-width multipliers of the warm-up solves when a new loop disagrees with the estimate (empty: none)."""
     max_prune_rounds: int = Field(20, ge=1)
     """At most this many remove-worst-and-re-solve rounds per optimisation; then all failing loops go at once."""
     lm_max_iterations: int = Field(100, ge=1)
@@ -193,6 +195,12 @@ def inv_sim(S: np.ndarray) -> np.ndarray:
     return out
 
 
+def _gaussian(sqrt_info: np.ndarray):
+    if np.allclose(sqrt_info, np.diag(np.diag(sqrt_info))):
+        return gtsam.noiseModel.Diagonal.Sigmas(1.0 / np.diag(sqrt_info))
+    return gtsam.noiseModel.Gaussian.SqrtInformation(sqrt_info)
+
+
 def sqrt_information(information: np.ndarray | None = None, sigmas: Sequence[float] | None = None) -> np.ndarray:
     """Upper-triangular square-root information (d, d) from an information matrix (d, d) or per-dimension sigmas (d,)."""
     if information is not None:
@@ -236,7 +244,7 @@ class PoseGraph:
         self._isam: gtsam.ISAM2 | None = None
         self._isam_in_sync = False
         self._estimate_stale = False
-        self._loop_noise_cache: dict[bytes, object] = {}
+        self._n_solved_edges = 0
         self.last_result: OptimizeResult | None = None
 
     # ------------------------------------------------------------- building
@@ -323,23 +331,40 @@ class PoseGraph:
     def optimize(self) -> OptimizeResult:
         """Full Levenberg-Marquardt re-solve from the current estimate, then chi-square loop pruning.
 
-        Each round removes the loop with the largest chi-square above the threshold and solves
-        again, until every active loop passes (or ``max_prune_rounds``, after which all failing
-        loops are removed at once and the graph is solved a last time).
+        When a loop added since the last solve disagrees with the current estimate (chi-square
+        above the threshold, as after a long drift), the loop kernels start wide and narrow in
+        ``graduated_widths`` steps (a graduated non-convexity in the spirit of GNC): the first solve
+        is nearly least squares, so a true loop can pull the drifted trajectory in before the
+        kernel would dismiss it. Then each round removes the loop with the largest chi-square
+        above the threshold and solves again, from the pre-solve estimate when the removed loop
+        is a new one, until every active loop passes (after ``max_prune_rounds`` all failing
+        loops go at once).
         """
         t0 = time.perf_counter()
+        if not self._ids:
+            raise PoseGraphError("cannot optimise an empty pose graph")
         self._refresh_estimate()
         cfg = self.cfg
         thr = cfg.loop_chi2_threshold
+        start = self._values
+        new = {e.index for e in self.edges[self._n_solved_edges:] if e.kind == "loop"}
+        err0 = self._graph().error(start)
         pruned: list[int] = []
-        if not self._ids:
-            raise PoseGraphError("cannot optimise an empty pose graph")
-        graph = self._graph()
-        err0 = graph.error(self._values)
-        values, iters = self._lm(graph, self._values)
+        iters = 0
+
+        def solve(initial: gtsam.Values) -> gtsam.Values:
+            nonlocal iters
+            far = [e for e in self._update_chi2(initial) if e.index in new and e.chi2 > thr]
+            widths = list(cfg.graduated_widths) + [1.0] if far else [1.0]
+            values = initial
+            for w in widths:
+                values, it = self._lm(self._graph(w), values)
+                iters += it
+            return values
+
+        values = solve(start)
         for rnd in range(cfg.max_prune_rounds + 1):
-            loops = self._update_chi2(values)
-            failing = [e for e in loops if e.chi2 > thr]
+            failing = [e for e in self._update_chi2(values) if e.chi2 > thr]
             if not cfg.prune_loops or not failing:
                 break
             drop = failing if rnd == cfg.max_prune_rounds else [max(failing, key=lambda e: e.chi2)]
@@ -348,14 +373,15 @@ class PoseGraph:
                 e.pruned_reason = f"chi2 {e.chi2:.1f} > {thr:.1f} after optimisation"
                 pruned.append(e.index)
                 log.info("pose graph: pruned loop %d-%d (chi2 %.1f > %.1f)", e.i, e.j, e.chi2, thr)
-            graph = self._graph()
-            values, it = self._lm(graph, values)
-            iters += it
+            # A pruned new loop may have bent the graph: start again from before it.
+            values = solve(start if any(e.index in new for e in drop) else values)
+        self._update_chi2(values)
         self._values = values
+        self._n_solved_edges = len(self.edges)
         self._isam_in_sync = False
         self._estimate_stale = False
-        res = OptimizeResult(float(err0), float(graph.error(values)), iters, (time.perf_counter() - t0) * 1000.0,
-                             pruned, len(self.active_loops))
+        res = OptimizeResult(float(err0), float(self._graph().error(values)), iters,
+                             (time.perf_counter() - t0) * 1000.0, pruned, len(self.active_loops))
         self.last_result = res
         log.debug("pose graph: LM %d it, error %.3g -> %.3g, %d loops active, %.1f ms",
                   iters, res.error_before, res.error_after, res.n_active_loops, res.time_ms)
@@ -472,10 +498,8 @@ class PoseGraph:
         d = self.cfg.dof
         if sqrt_info.shape != (d, d):
             raise PoseGraphError(f"{kind} {i}-{j}: information must be {d}x{d} in {self.mode} mode, got {sqrt_info.shape}")
-        diag = np.allclose(sqrt_info, np.diag(np.diag(sqrt_info)))
-        base = (gtsam.noiseModel.Diagonal.Sigmas(1.0 / np.diag(sqrt_info)) if diag
-                else gtsam.noiseModel.Gaussian.SqrtInformation(sqrt_info))
-        noise = base if kind == "odometry" else self._robust(base)
+        base = _gaussian(sqrt_info)
+        noise = base if kind == "odometry" else self._loop_noise(sqrt_info)
         x = to_gtsam(T_i_j, self.mode)
         factor = (gtsam.BetweenFactorPose3(i, j, x, noise) if self.mode == "se3"
                   else gtsam.BetweenFactorSimilarity3(i, j, x, noise))
@@ -483,21 +507,27 @@ class PoseGraph:
         self.edges.append(edge)
         return edge
 
-    def _robust(self, base):
+    def _loop_noise(self, sqrt_info: np.ndarray, kernel_width: float = 1.0):
+        """Gaussian noise of ``sqrt_info`` under the configured robust kernel, ``kernel_width`` times as wide."""
         c = self.cfg
+        base = _gaussian(sqrt_info)
         if c.robust_kernel == "none":
             return base
         est = gtsam.noiseModel.mEstimator
-        kernel = est.Cauchy.Create(c.robust_param) if c.robust_kernel == "cauchy" else est.Huber.Create(c.robust_param)
+        k = c.robust_param * kernel_width
+        kernel = est.Cauchy.Create(k) if c.robust_kernel == "cauchy" else est.Huber.Create(k)
         return gtsam.noiseModel.Robust.Create(kernel, base)
 
-    def _graph(self) -> gtsam.NonlinearFactorGraph:
+    def _graph(self, kernel_width: float = 1.0) -> gtsam.NonlinearFactorGraph:
+        """Priors, odometry and active loops; loop kernels ``kernel_width`` times the configured width."""
         g = gtsam.NonlinearFactorGraph()
         for _, f in self._priors:
             g.add(f)
         for e in self.edges:
-            if e.kind == "odometry" or e.active:
+            if e.kind == "odometry" or (e.active and kernel_width == 1.0):
                 g.add(e.factor)
+            elif e.active:
+                g.add(e.factor.cloneWithNewNoiseModel(self._loop_noise(e.sqrt_info, kernel_width)))
         return g
 
     def _lm(self, graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values) -> tuple[gtsam.Values, int]:
