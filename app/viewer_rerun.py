@@ -219,7 +219,7 @@ def default_blueprint(has_gt: bool = True) -> rrb.Blueprint:
         ),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline="frame", play_state="following"),
         auto_views=False,
     )
 
@@ -242,9 +242,9 @@ class RerunViewer:
         self.cfg = RerunViewerConfig(**{**(config or RerunViewerConfig()).model_dump(), **options})
         self.mode = mode
         self.rrd_path = Path(rrd_path) if mode == "rrd" else (Path(also_rrd) if also_rrd else None)
-        self.url: str | None = None
+        self.url: str | None = f"rerun+http://127.0.0.1:{grpc_port}/proxy" if mode == "serve" else None
         """gRPC address of the data (serve / connect) and, in serve mode, ``web_url`` of the web viewer."""
-        self.web_url: str | None = None
+        self.web_url: str | None = f"http://127.0.0.1:{web_port}/?url={_quote(self.url)}" if mode == "serve" else None
         self._connect_url, self._grpc_port, self._web_port, self._open_browser = connect_url, grpc_port, web_port, open_browser
         self._name = recording_name
         self.rec: rr.RecordingStream | None = None
@@ -282,6 +282,7 @@ class RerunViewer:
         if self.mode == "serve":
             server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=self._grpc_port)
             self.url = server.uri
+            self.web_url = f"http://127.0.0.1:{self._web_port}/?url={_quote(self.url)}"
             sinks.append(server)
         elif self.mode == "connect":
             self.url = self._connect_url or f"rerun+http://127.0.0.1:{self._grpc_port}/proxy"
@@ -297,7 +298,6 @@ class RerunViewer:
         rec.set_sinks(*sinks, default_blueprint=bp)
         if self.mode == "serve":
             rr.serve_web_viewer(web_port=self._web_port, open_browser=self._open_browser, connect_to=self.url)
-            self.web_url = f"http://127.0.0.1:{self._web_port}/?url={_quote(self.url)}"
             log.info("rerun web viewer at %s", self.web_url)
         self.rec = rec
         return rec
@@ -585,9 +585,9 @@ class RerunViewer:
         if by_class or rgb is None:
             self._log_classes()
             ids = class_ids if class_ids is not None else np.zeros(len(xyz), np.uint16)
-            arch = rr.Points3D(np.asarray(xyz, np.float32), class_ids=ids, radii=rr.Radius.ui_points(1.5))
+            arch = rr.Points3D(np.asarray(xyz, np.float32), class_ids=ids, radii=rr.Radius.ui_points(2.0))
         else:
-            arch = rr.Points3D(np.asarray(xyz, np.float32), colors=_pack_rgba(rgb), radii=rr.Radius.ui_points(1.5),
+            arch = rr.Points3D(np.asarray(xyz, np.float32), colors=_pack_rgba(rgb), radii=rr.Radius.ui_points(2.0),
                                class_ids=class_ids if labelled else None)
         self.rec.log("world/map/points", arch, static=static)
         self.n_map_logs += 1

@@ -36,8 +36,16 @@ class ObjectsConfig(BaseModel):
     """Components with fewer points are not instances."""
     box_quantile: float = Field(0.02, ge=0, lt=0.5)
     """Box extents along the principal axes span these quantiles of the points (0 = min/max)."""
+    min_keyframes: int = Field(2, ge=1)
+    """An instance needs detections of its class from at least this many keyframes."""
+    merge_fraction: float = Field(0.2, gt=0, le=1)
+    """Two components of a class merge (the same object seen again without shared detections, e.g.
+    after a loop) when this fraction of the smaller one lies within ``cluster_radius_m`` of the other."""
     upright_axis: tuple[float, float, float] | None = None
-    """World direction of "up" when known: boxes then rotate about it only (yaw); None = full PCA."""
+    """World direction of "up" when known: boxes rotate about it only (yaw)."""
+    upright_from_cameras: bool = True
+    """Without ``upright_axis``, take "up" as the mean of the keyframes' camera up axes (-y) when they
+    agree (cameras held upright, heading varying); otherwise boxes follow the points' principal axes."""
     keep_overlap: float = Field(0.3, gt=0, le=1)
     """A new component keeps an old instance's id when at least this fraction of the smaller of the
     two is shared."""
@@ -112,6 +120,19 @@ def oriented_box(xyz: np.ndarray, quantile: float = 0.0, up: np.ndarray | None =
     return mean + R @ ((lo + hi) / 2), hi - lo, R
 
 
+def estimate_up(R_world_cams: np.ndarray, min_agreement: float = 0.8) -> np.ndarray | None:
+    """World "up" as the mean camera up axis (-y of OpenCV cameras), or None when they disagree.
+
+    R_world_cams: (K, 3, 3) float64 keyframe rotations. The mean of K unit vectors has norm 1 when
+    they all agree; below ``min_agreement`` the cameras were not held upright and None is returned.
+    """
+    if len(R_world_cams) == 0:
+        return None
+    m = -np.asarray(R_world_cams)[:, :, 1].mean(axis=0)
+    n = np.linalg.norm(m)
+    return m / n if n >= min_agreement else None
+
+
 class ObjectMap:
     """Instances over the labelled points of a ``SemanticMap`` (which calls ``recluster``)."""
 
@@ -135,15 +156,21 @@ class ObjectMap:
         return out
 
     def recluster(self, xyz: np.ndarray, labels: np.ndarray, label_names: list[str], usable: np.ndarray,
-                  obs_point: np.ndarray, obs_det: np.ndarray, det_label: np.ndarray) -> None:
+                  obs_point: np.ndarray, obs_det: np.ndarray, det_label: np.ndarray, det_kf: np.ndarray) -> None:
         """Cluster labelled points per class and carry instance ids over by overlap.
 
         xyz: (M, 3) float64 world metres of every map point. labels: (M,) int64 index into
         ``label_names`` (0 = background). usable: (M,) bool points that may join an instance (alive).
         obs_point, obs_det: (P,) int64 pairs "point fell inside detection" (global detection ids);
-        det_label: (D,) int64 label index of each detection.
+        det_label, det_kf: (D,) int64 label index and keyframe id of each detection.
         """
         cfg = self.cfg
+
+        def n_keyframes(group: np.ndarray, c: int) -> int:
+            sel = np.isin(obs_point, group)
+            d = obs_det[sel]
+            return len(np.unique(det_kf[d[det_label[d] == c]]))
+
         old = self.point_instance(len(xyz))
         new_members: dict[int, np.ndarray] = {}
         new_class: dict[int, str] = {}
@@ -152,9 +179,9 @@ class ObjectMap:
             if len(pts) < cfg.min_points:
                 continue
             comps = self._components(xyz[pts], pts, obs_point, obs_det, det_label == c)
-            groups = [pts[comps == k] for k in np.unique(comps)]
-            groups = sorted((g for g in groups if len(g) >= cfg.min_points), key=len, reverse=True)
-            for g in groups:
+            groups = self._merge_overlapping([pts[comps == k] for k in np.unique(comps)], xyz)
+            groups = [g for g in groups if len(g) >= cfg.min_points and n_keyframes(g, c) >= cfg.min_keyframes]
+            for g in sorted(groups, key=len, reverse=True):
                 k = self._inherit_id(g, old, new_members, label_names[c])
                 new_members[k] = g
                 new_class[k] = label_names[c]
@@ -175,6 +202,33 @@ class ObjectMap:
             pairs = pairs[shared]
         g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else coo_matrix((n, n))
         return connected_components(g, directed=False)[1]
+
+    def _merge_overlapping(self, groups: list[np.ndarray], xyz: np.ndarray) -> list[np.ndarray]:
+        """Union groups (point id arrays) of which ``merge_fraction`` of the smaller lies within the radius of the larger."""
+        r, groups = self.cfg.cluster_radius_m, sorted(groups, key=len, reverse=True)
+        parent = list(range(len(groups)))
+
+        def find(i: int) -> int:
+            while parent[i] != i:
+                parent[i] = parent[parent[i]]
+                i = parent[i]
+            return i
+
+        lo = [xyz[g].min(axis=0) - r for g in groups]
+        hi = [xyz[g].max(axis=0) + r for g in groups]
+        trees: dict[int, cKDTree] = {}
+        for i in range(len(groups)):
+            for j in range(i + 1, len(groups)):
+                if np.any(lo[i] > hi[j]) or np.any(lo[j] > hi[i]) or find(i) == find(j):
+                    continue
+                tree = trees.setdefault(i, cKDTree(xyz[groups[i]]))
+                dist, _ = tree.query(xyz[groups[j]], distance_upper_bound=r)
+                if np.isfinite(dist).mean() >= self.cfg.merge_fraction:
+                    parent[find(j)] = find(i)
+        merged: dict[int, list[np.ndarray]] = {}
+        for i, g in enumerate(groups):
+            merged.setdefault(find(i), []).append(g)
+        return [np.sort(np.concatenate(v)) for v in merged.values()]
 
     def _inherit_id(self, group: np.ndarray, old: np.ndarray, taken: dict, class_name: str) -> int:
         prev = old[group]
@@ -197,14 +251,13 @@ class ObjectMap:
         self._next_id += 1
         return k
 
-    def instances(self, xyz: np.ndarray, probs_of: callable, det_info: callable) -> list[ObjectInstance]:
+    def instances(self, xyz: np.ndarray, probs_of: callable, det_info: callable, up: np.ndarray | None = None) -> list[ObjectInstance]:
         """Instances with boxes from the current positions ``xyz`` (M, 3).
 
         probs_of(point_ids, class_name) -> (N,) fused probabilities; det_info(point_ids, class_name)
-        -> (mean detection score, keyframe ids).
+        -> (mean detection score, keyframe ids). up: (3,) world up for upright boxes, or None.
         """
         cfg = self.cfg
-        up = None if cfg.upright_axis is None else np.asarray(cfg.upright_axis, np.float64)
         out = []
         for k in self.instance_ids:
             pts = self._members[k]

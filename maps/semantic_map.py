@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from maps.objects import ObjectInstance, ObjectMap, ObjectsConfig
+from maps.objects import ObjectInstance, ObjectMap, ObjectsConfig, estimate_up
 from slam.detection import Detections, Detector, detect_frame
 from slam.frontend import Keyframe, MapPoints
 from slam.geometry import inv_se3, transform
@@ -60,13 +60,13 @@ class SemanticConfig(BaseModel):
     """Log-evidence for background each time a point is seen outside every detection."""
     depth_rejected_nats: float = Field(1.0, ge=0)
     """Log-evidence for background when a point inside a box fails the depth gate."""
-    background_prior_nats: float = Field(2.0, ge=0)
+    background_prior_nats: float = Field(1.5, ge=0)
     """Prior log-odds of background against any one class."""
     depth_kde_rel: float = Field(0.05, gt=0)
     """Bandwidth of the box's depth density, in log-depth (relative depth)."""
     depth_band_rel: float = Field(0.12, gt=0)
     """Half-width of the depth gate relative to the dominant depth."""
-    depth_band_extent: float = Field(0.6, ge=0)
+    depth_band_extent: float = Field(0.4, ge=0)
     """The gate widens to this times the object's metric size implied by the box (short side)."""
     min_box_points: int = Field(4, ge=1)
     """A detection with fewer keypoints with depth inside gives no evidence."""
@@ -250,9 +250,18 @@ class SemanticMap:
         if self._dirty:
             obs_p, obs_d = self._obs_arrays()
             self._objects.recluster(xyz, self.point_labels, self.label_names, self._usable(), obs_p, obs_d,
-                                    np.asarray(self._det_label, np.int64))
+                                    np.asarray(self._det_label, np.int64), np.asarray(self._det_kf, np.int64))
             self._dirty = False
-        return self._objects.instances(xyz, self._probs_of, self._det_info)
+        return self._objects.instances(xyz, self._probs_of, self._det_info, self.up_axis())
+
+    def up_axis(self) -> np.ndarray | None:
+        """World up (3,) for upright boxes: configured, else estimated from the keyframes' cameras, else None."""
+        oc = self.cfg.objects
+        if oc.upright_axis is not None:
+            return np.asarray(oc.upright_axis, np.float64) / np.linalg.norm(oc.upright_axis)
+        if oc.upright_from_cameras and self.keyframes:
+            return estimate_up(np.array([kf.T_world_cam[:3, :3] for kf in self.keyframes]))
+        return None
 
     def point_instances(self) -> np.ndarray:
         """(M,) int64 instance id of every map point, -1 for none."""

@@ -81,6 +81,9 @@ class PoseGraphConfig(BaseModel):
     """At most this many remove-worst-and-re-solve rounds per optimisation; then all failing loops go at once."""
     lm_max_iterations: int = Field(100, ge=1)
     """Levenberg-Marquardt iteration cap of a full re-solve."""
+    gate_max_iterations: int = Field(20, ge=1)
+    """Iteration cap of the least-squares trial solve that gates a new loop (an unconverged trial
+    overstates the chi-square rise, so it errs toward rejecting)."""
     lm_relative_error_tol: float = Field(1e-6, gt=0)
     """Levenberg-Marquardt stops when the error decreases by less than this fraction."""
     isam_relinearize_threshold: float = Field(0.01, gt=0)
@@ -329,16 +332,20 @@ class PoseGraph:
 
     # ------------------------------------------------------------- solving
     def optimize(self) -> OptimizeResult:
-        """Full Levenberg-Marquardt re-solve from the current estimate, then chi-square loop pruning.
+        """Full re-solve from the current estimate: gate the new loops, Levenberg-Marquardt, prune.
 
-        When a loop added since the last solve disagrees with the current estimate (chi-square
-        above the threshold, as after a long drift), the loop kernels start wide and narrow in
-        ``graduated_widths`` steps (a graduated non-convexity in the spirit of GNC): the first solve
-        is nearly least squares, so a true loop can pull the drifted trajectory in before the
-        kernel would dismiss it. Then each round removes the loop with the largest chi-square
-        above the threshold and solves again, from the pre-solve estimate when the removed loop
-        is a new one, until every active loop passes (after ``max_prune_rounds`` all failing
-        loops go at once).
+        1. Loops added since the last solve that disagree with the estimate (chi-square above
+           the threshold, as after a long drift) are gated one by one: a nearly least-squares
+           solve (kernels ``graduated_widths[0]`` times wider) with the loop, and the loop stays
+           only if it raises the graph's chi-square by less than the threshold (the innovation
+           test of the loop against the graph's own prediction; it needs odometry sigmas that
+           cover the real drift). A loop that fails is pruned and the estimate reverts.
+        2. Levenberg-Marquardt with the loop kernels narrowing through ``graduated_widths`` to the
+           configured width (a graduated non-convexity in the spirit of GNC), so a loop that
+           pulled the trajectory in is not dismissed by the kernel on the way.
+        3. Each round then removes the active loop with the largest chi-square above the
+           threshold and solves again, until all pass (after ``max_prune_rounds`` all failing
+           loops go at once).
         """
         t0 = time.perf_counter()
         if not self._ids:
@@ -346,35 +353,51 @@ class PoseGraph:
         self._refresh_estimate()
         cfg = self.cfg
         thr = cfg.loop_chi2_threshold
-        start = self._values
-        new = {e.index for e in self.edges[self._n_solved_edges:] if e.kind == "loop"}
-        err0 = self._graph().error(start)
+        values = self._values
+        new = [e for e in self.edges[self._n_solved_edges:] if e.kind == "loop" and e.active]
+        err0 = self._graph().error(values)
         pruned: list[int] = []
         iters = 0
+        wide = cfg.graduated_widths[0] if cfg.graduated_widths else 1.0
 
-        def solve(initial: gtsam.Values) -> gtsam.Values:
-            nonlocal iters
-            far = [e for e in self._update_chi2(initial) if e.index in new and e.chi2 > thr]
-            widths = list(cfg.graduated_widths) + [1.0] if far else [1.0]
-            values = initial
+        def prune(e: Edge, reason: str) -> None:
+            e.active = False
+            e.pruned_reason = reason
+            pruned.append(e.index)
+            log.info("pose graph: pruned loop %d-%d (%s)", e.i, e.j, reason)
+
+        # 1. Innovation gate of the new loops that the estimate does not already satisfy.
+        for e in new:
+            e.active = False
+        far = False
+        for e in new:
+            e.active = True
+            if self._loop_chi2(e, values) <= thr:
+                continue
+            far = True
+            base = 2.0 * self._graph(wide).error(values)
+            trial, it = self._lm(self._graph(wide), values, cfg.gate_max_iterations)
+            iters += it
+            delta = 2.0 * self._graph(wide).error(trial) - base
+            e.chi2 = self._loop_chi2(e, trial)
+            if cfg.prune_loops and delta > thr:
+                prune(e, f"raises the graph chi2 by {delta:.1f} > {thr:.1f}")
+            else:
+                values = trial
+
+        # 2. Graduated solve, 3. chi-square pruning.
+        widths = (list(cfg.graduated_widths) if far else []) + [1.0]
+        for rnd in range(cfg.max_prune_rounds + 2):
             for w in widths:
                 values, it = self._lm(self._graph(w), values)
                 iters += it
-            return values
-
-        values = solve(start)
-        for rnd in range(cfg.max_prune_rounds + 1):
             failing = [e for e in self._update_chi2(values) if e.chi2 > thr]
-            if not cfg.prune_loops or not failing:
+            if not cfg.prune_loops or not failing or rnd > cfg.max_prune_rounds:
                 break
             drop = failing if rnd == cfg.max_prune_rounds else [max(failing, key=lambda e: e.chi2)]
             for e in drop:
-                e.active = False
-                e.pruned_reason = f"chi2 {e.chi2:.1f} > {thr:.1f} after optimisation"
-                pruned.append(e.index)
-                log.info("pose graph: pruned loop %d-%d (chi2 %.1f > %.1f)", e.i, e.j, e.chi2, thr)
-            # A pruned new loop may have bent the graph: start again from before it.
-            values = solve(start if any(e.index in new for e in drop) else values)
+                prune(e, f"chi2 {e.chi2:.1f} > {thr:.1f} after optimisation")
+            widths = [1.0]
         self._update_chi2(values)
         self._values = values
         self._n_solved_edges = len(self.edges)
@@ -530,9 +553,10 @@ class PoseGraph:
                 g.add(e.factor.cloneWithNewNoiseModel(self._loop_noise(e.sqrt_info, kernel_width)))
         return g
 
-    def _lm(self, graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values) -> tuple[gtsam.Values, int]:
+    def _lm(self, graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values,
+            max_iterations: int | None = None) -> tuple[gtsam.Values, int]:
         params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self.cfg.lm_max_iterations)
+        params.setMaxIterations(max_iterations or self.cfg.lm_max_iterations)
         params.setRelativeErrorTol(self.cfg.lm_relative_error_tol)
         opt = gtsam.LevenbergMarquardtOptimizer(graph, initial, params)
         try:
@@ -541,11 +565,15 @@ class PoseGraph:
             raise PoseGraphError(f"pose graph optimisation failed: {e}") from e
         return values, int(opt.iterations())
 
+    @staticmethod
+    def _loop_chi2(e: Edge, values: gtsam.Values) -> float:
+        r = e.sqrt_info @ np.asarray(e.factor.unwhitenedError(values))
+        return float(r @ r)
+
     def _update_chi2(self, values: gtsam.Values) -> list[Edge]:
         loops = self.active_loops
         for e in loops:
-            r = e.sqrt_info @ np.asarray(e.factor.unwhitenedError(values))
-            e.chi2 = float(r @ r)
+            e.chi2 = self._loop_chi2(e, values)
         return loops
 
     def _incremental(self, factors: list, new_values: list[tuple[int, np.ndarray]]) -> None:

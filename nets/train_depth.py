@@ -1,0 +1,298 @@
+"""Training of the depth networks (``semslam train depth``): ``train_depth(cfg) -> Path``.
+
+One loop for every kind of supervision: dense RGB-D, stereo pseudo ground truth and sparse
+triangulated depth all become a masked target map at the network input size, trained with the
+seed's berHu (plus optional scale-invariant, smoothness, confidence and photometric terms, see
+``LossConfig``). Posed sequences can add the photometric reprojection loss between neighbours
+with their known poses. The seed's optimiser is SGD with momentum 0.9 and a step decay
+(lr / 10 every ``lr_step_iterations``); Adam is an option.
+
+Outputs in ``out_dir``: ``last.pth`` (every validation and at the end), ``best.pth`` (lowest
+validation rel), ``log.jsonl`` (one line per logged step and per validation), ``config.yaml``.
+``resume`` continues a run from its checkpoint (model, optimiser, scheduler, iteration).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from nets.depth import DepthNetConfig, PredictorConfig, build_depth_net, model_from_checkpoint, read_checkpoint, save_checkpoint
+from nets.depth_data import AugmentConfig, DepthSample, DepthSourceConfig, TrainItem, load_source, make_item
+from nets.depth_losses import berhu_loss, confidence_nll, photometric_loss, scale_invariant_loss, smoothness_loss
+from nets.depth_metrics import DepthMetricAccumulator
+from slam.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+
+class LossConfig(BaseModel):
+    """Weights of the loss terms (0 switches a term off)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    berhu: float = Field(1.0, ge=0)
+    """Reverse Huber on depth in metres (the seed's loss)."""
+    scale_invariant: float = Field(0.0, ge=0)
+    """Eigen's scale-invariant log loss."""
+    scale_invariant_lambda: float = Field(0.5, ge=0, le=1)
+    """Its lambda (0: plain log MSE, 1: fully scale invariant)."""
+    smoothness: float = Field(0.0, ge=0)
+    """Edge-aware smoothness of normalised inverse depth."""
+    photometric: float = Field(0.0, ge=0)
+    """Photometric reprojection between neighbours of posed sources (needs ``kind: posed``)."""
+    confidence: float = Field(1.0, ge=0)
+    """Laplace likelihood that trains the confidence head (when the net has one)."""
+
+
+class TrainDepthConfig(BaseModel):
+    """Everything ``semslam train depth`` uses."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    net: DepthNetConfig = DepthNetConfig()
+    """Architecture (stored in the checkpoint)."""
+    predictor: PredictorConfig = PredictorConfig()
+    """Network input size and inference threads (stored in the checkpoint)."""
+    train: list[DepthSourceConfig] = Field(default_factory=lambda: [DepthSourceConfig(options={"n_frames": 60, "width": 320, "height": 240})])
+    """Training sources (all samples pooled)."""
+    val: list[DepthSourceConfig] = Field(default_factory=list)
+    """Validation sources (never trained on); empty: no validation."""
+    augment: AugmentConfig = AugmentConfig()
+    """The seed's augmentations."""
+    loss: LossConfig = LossConfig()
+    """Loss terms."""
+    optimizer: Literal["sgd", "adam"] = "sgd"
+    """sgd: the seed's SGD with momentum; adam: Adam (faster for short fine-tuning)."""
+    lr: float = Field(1e-4, gt=0)
+    """Initial learning rate (the seed: 1e-4)."""
+    momentum: float = Field(0.9, ge=0, lt=1)
+    """SGD momentum (the seed: 0.9)."""
+    weight_decay: float = Field(1e-4, ge=0)
+    """L2 weight decay."""
+    lr_step_iterations: int = Field(10_000, ge=1)
+    """Divide the learning rate by 1 / lr_gamma every this many iterations (the seed: 10k)."""
+    lr_gamma: float = Field(0.1, gt=0, le=1)
+    """Step-decay factor (the seed: 0.1)."""
+    batch_size: int = Field(4, ge=1)
+    """Images per step (the seed: 4)."""
+    iterations: int = Field(100_000, ge=1)
+    """Optimiser steps (the seed: 100k)."""
+    time_limit_min: float | None = Field(None, gt=0)
+    """Stop (and save) after this much wall time, whatever ``iterations`` says."""
+    val_every: int = Field(500, ge=1)
+    """Validate and write last.pth every this many iterations."""
+    log_every: int = Field(20, ge=1)
+    """Write a log.jsonl line every this many iterations."""
+    init_weights: str | None = None
+    """Start from this depth checkpoint's model weights (fine-tuning); optimiser state is not taken."""
+    resume: str | None = None
+    """Continue this run's checkpoint (model, optimiser, scheduler, iteration)."""
+    out_dir: str = "weights/depth"
+    """Where checkpoints and logs go (weights/ is not versioned)."""
+    seed: int = 0
+    """Seed of sampling and augmentation."""
+    num_threads: int = Field(2, ge=1)
+    """torch CPU threads for training."""
+    progress: bool = True
+    """Show a rich progress bar."""
+
+
+def _to_batch(items: list[TrainItem]) -> dict[str, torch.Tensor]:
+    from nets.depth import IMAGENET_MEAN, IMAGENET_STD
+
+    img = np.stack([(it.image - IMAGENET_MEAN) / IMAGENET_STD for it in items]).transpose(0, 3, 1, 2)
+    batch = {
+        "image": torch.from_numpy(np.ascontiguousarray(img, dtype=np.float32)),
+        "plain": torch.from_numpy(np.ascontiguousarray(np.stack([it.plain for it in items]).transpose(0, 3, 1, 2))),
+        "depth": torch.from_numpy(np.stack([it.depth_m for it in items])[:, None]),
+        "K": torch.from_numpy(np.stack([it.K for it in items])).float(),
+    }
+    return batch
+
+
+def compute_loss(model: torch.nn.Module, items: list[TrainItem], loss_cfg: LossConfig) -> tuple[torch.Tensor, dict[str, float]]:
+    """Forward one batch and sum the weighted loss terms. Returns (loss, {term: value})."""
+    b = _to_batch(items)
+    out = model(b["image"])
+    pred, gt = out["depth_m"], b["depth"]
+    mask = gt > 0
+    terms: dict[str, torch.Tensor] = {}
+    if loss_cfg.berhu:
+        terms["berhu"] = loss_cfg.berhu * berhu_loss(pred, gt, mask)
+    if loss_cfg.scale_invariant:
+        terms["scale_invariant"] = loss_cfg.scale_invariant * scale_invariant_loss(pred, gt, mask, loss_cfg.scale_invariant_lambda)
+    if loss_cfg.smoothness:
+        terms["smoothness"] = loss_cfg.smoothness * smoothness_loss(pred, b["plain"])
+    if loss_cfg.confidence and "log_sigma" in out:
+        terms["confidence"] = loss_cfg.confidence * confidence_nll(pred, gt, out["log_sigma"], mask)
+    if loss_cfg.photometric:
+        # Only items with neighbour images take part; all of a batch share the neighbour count.
+        idx = [i for i, it in enumerate(items) if it.sources]
+        n_src = min((len(items[i].sources) for i in idx), default=0)
+        if idx and n_src:
+            srcs = [torch.from_numpy(np.stack([items[i].sources[s][0] for i in idx]).transpose(0, 3, 1, 2).copy()) for s in range(n_src)]
+            Ts = [torch.from_numpy(np.stack([items[i].sources[s][1] for i in idx])).float() for s in range(n_src)]
+            terms["photometric"] = loss_cfg.photometric * photometric_loss(b["plain"][idx], srcs, pred[idx], b["K"][idx], Ts)
+    if not terms:
+        raise ConfigError("every loss weight is 0: nothing to train")
+    loss = sum(terms.values())
+    return loss, {k: float(v.detach()) for k, v in terms.items()}
+
+
+def validate(model: torch.nn.Module, samples: list[DepthSample], input_hw: tuple[int, int], aug: AugmentConfig) -> dict:
+    """Metrics of ``model`` on ``samples`` at the network input size (no augmentation)."""
+    acc = DepthMetricAccumulator()
+    plain = aug.model_copy(update={"enabled": False})
+    rng = np.random.default_rng(0)
+    was_training = model.training
+    model.eval()
+    with torch.inference_mode():
+        for s in samples:
+            it = make_item(s, input_hw, plain, rng)
+            pred = model(_to_batch([it])["image"])["depth_m"][0, 0].numpy()
+            acc.add(pred, it.depth_m)
+    model.train(was_training)
+    return acc.summary()
+
+
+def _load_samples(sources: list[DepthSourceConfig], with_neighbours: bool) -> list[DepthSample]:
+    out: list[DepthSample] = []
+    for src in sources:
+        out += load_source(src, with_neighbours)
+    return out
+
+
+def build_optimizer(model: torch.nn.Module, cfg: TrainDepthConfig):
+    """The optimiser and the step-decay scheduler of ``cfg``."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    if cfg.optimizer == "sgd":
+        opt = torch.optim.SGD(params, lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+    else:
+        opt = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.lr_step_iterations, gamma=cfg.lr_gamma)
+    return opt, sched
+
+
+class _Bar:
+    """A rich progress bar, or nothing."""
+
+    def __init__(self, on: bool, total: int, done: int):
+        self.p = None
+        if on:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            self.p = Progress(TextColumn("train depth"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                              TimeElapsedColumn(), TimeRemainingColumn(), TextColumn("{task.fields[info]}"))
+            self.task = self.p.add_task("train", total=total, completed=done, info="")
+            self.p.start()
+
+    def step(self, info: str) -> None:
+        if self.p is not None:
+            self.p.update(self.task, advance=1, info=info)
+
+    def close(self) -> None:
+        if self.p is not None:
+            self.p.stop()
+
+
+def train_depth(cfg: TrainDepthConfig) -> Path:
+    """Train a depth network as ``cfg`` says; returns the path of the final checkpoint (last.pth)."""
+    import yaml
+
+    torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+
+    start_it, best = 0, math.inf
+    if cfg.resume:
+        ckpt = read_checkpoint(cfg.resume)
+        model, _, _ = model_from_checkpoint(ckpt, cfg.resume)
+        opt, sched = build_optimizer(model, cfg)
+        if ckpt.get("optimizer"):
+            opt.load_state_dict(ckpt["optimizer"])
+        if ckpt.get("lr_scheduler"):
+            sched.load_state_dict(ckpt["lr_scheduler"])
+        start_it = int(ckpt.get("iteration", 0))
+        best = float((ckpt.get("metrics") or {}).get("best_rel", math.inf))
+        log.info("resuming %s at iteration %d", cfg.resume, start_it)
+    else:
+        model = build_depth_net(cfg.net, pretrained=True)
+        if cfg.init_weights:
+            model.load_state_dict(model_from_checkpoint(read_checkpoint(cfg.init_weights), cfg.init_weights)[0].state_dict())
+        opt, sched = build_optimizer(model, cfg)
+
+    with_nb = cfg.loss.photometric > 0
+    train_samples = _load_samples(cfg.train, with_nb)
+    val_samples = _load_samples(cfg.val, False) if cfg.val else []
+    if not train_samples:
+        raise ConfigError("no training samples")
+    log.info("training %s on %d samples (%d validation), input %s", cfg.net.arch, len(train_samples), len(val_samples), cfg.predictor.input_hw)
+
+    logf = (out / "log.jsonl").open("a")
+    t0 = time.perf_counter()
+    model.train()
+    bar = _Bar(cfg.progress, cfg.iterations, start_it)
+    it, saved_it = start_it, -1
+
+    def checkpoint(it: int, metrics: dict | None) -> Path:
+        epoch = it * cfg.batch_size // max(len(train_samples), 1)
+        return save_checkpoint(out / "last.pth", model, cfg.net, cfg.predictor, opt, sched, epoch, it,
+                               cfg.model_dump(mode="json"), metrics)
+
+    try:
+        while it < cfg.iterations:
+            if cfg.time_limit_min and time.perf_counter() - t0 > 60.0 * cfg.time_limit_min:
+                log.info("time limit of %.1f min reached at iteration %d", cfg.time_limit_min, it)
+                break
+            picks = rng.integers(0, len(train_samples), size=cfg.batch_size)
+            items = [make_item(train_samples[i], cfg.predictor.input_hw, cfg.augment, rng, with_nb) for i in picks]
+            loss, terms = compute_loss(model, items, cfg.loss)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            sched.step()
+            it += 1
+            bar.step(f"loss {float(loss.detach()):.3f}")
+            if it % cfg.log_every == 0:
+                logf.write(json.dumps({"iteration": it, "loss": float(loss), **terms, "lr": opt.param_groups[0]["lr"],
+                                       "elapsed_s": round(time.perf_counter() - t0, 1)}) + "\n")
+                logf.flush()
+            if it % cfg.val_every == 0:
+                best = _validate_and_save(model, val_samples, cfg, it, best, checkpoint, logf, t0)["best_rel"]
+                saved_it = it
+    finally:
+        bar.close()
+        if saved_it != it:
+            _validate_and_save(model, val_samples, cfg, it, best, checkpoint, logf, t0)
+        logf.close()
+    return out / "last.pth"
+
+
+def _validate_and_save(model, val_samples, cfg: TrainDepthConfig, it: int, best: float, checkpoint, logf, t0: float) -> dict:
+    metrics: dict = {"best_rel": best}
+    if val_samples:
+        summary = validate(model, val_samples, cfg.predictor.input_hw, cfg.augment)
+        metrics.update(summary)
+        logf.write(json.dumps({"iteration": it, "val": summary, "elapsed_s": round(time.perf_counter() - t0, 1)}) + "\n")
+        logf.flush()
+        rel = summary["raw"]["rel"]
+        if np.isfinite(rel) and rel < best:
+            metrics["best_rel"] = rel
+            checkpoint(it, metrics)
+            (Path(cfg.out_dir) / "last.pth").replace(Path(cfg.out_dir) / "best.pth")
+        log.info("iteration %d: val rel %.3f rms %.2f delta1 %.3f (median-scaled rel %.3f)", it, rel,
+                 summary["raw"]["rms"], summary["raw"]["delta1"], summary["median_scaled"]["rel"])
+    checkpoint(it, metrics)
+    return metrics
