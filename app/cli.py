@@ -206,12 +206,13 @@ def bench_tracking(
     path: Path = typer.Argument(Path("../shared/data/kitti_odometry_07_f0000-0159"), help="KITTI root."),
     sequence: str = typer.Option("07", "--sequence", "-s"),
     n_frames: int = typer.Option(60, "--n-frames", "-n"),
-    depth: DepthChoice = typer.Option(DepthChoice.stereo, "--depth", help="Depth source for the tracked run (stereo needs a pair; else sensor)."),
+    depth: DepthChoice = typer.Option(DepthChoice.stereo, "--depth", help="Depth source for the tracked run (stereo needs a pair, net needs weights)."),
+    depth_weights: Optional[Path] = typer.Option(None, "--depth-weights", help="Depth network weights (--depth net)."),
 ) -> None:
     """Per-module ms per frame, and tracking time against ORB extraction + one descriptor match."""
     from app.bench import bench_tracking as run_bench
 
-    run_bench(path, sequence, n_frames, depth.value)
+    run_bench(path, sequence, n_frames, depth.value, str(depth_weights) if depth_weights else None)
 
 
 @bench_app.command("frontend")
