@@ -65,6 +65,9 @@ def _print_summary(summary) -> None:
     t.add_row("keyframes", str(summary.n_keyframes))
     t.add_row("map points", str(summary.n_map_points))
     t.add_row("lost frames", str(summary.n_lost))
+    sem = (summary.metrics or {}).get("semantic")
+    if sem:
+        t.add_row("objects", f"{sem['objects']} ({sem['detector']}, {sem['detections']} detections on {sem['keyframes']} keyframes)")
     t.add_row("fps", f"{summary.fps:.1f}")
     m = (summary.metrics or {}).get("trajectory")
     if m:
@@ -177,6 +180,25 @@ def eval_cmd(
                       f"t_rel {d['t_rel_percent']:.3f} %  r_rel {d['r_rel_deg_per_100m']:.3f} deg/100m")
     t.add_row("path length (gt)", f"{m['path_length_m']:.3f} m")
     Console().print(t)
+
+
+class ExportFormat(str, Enum):
+    ply = "ply"
+    pcd = "pcd"
+    objects = "objects"
+    colmap = "colmap"
+
+
+@app.command()
+def export(
+    result_dir: Path = typer.Argument(..., help="A results folder (or its `latest` link)."),
+    fmt: ExportFormat = typer.Option(ExportFormat.ply, "--format", "-f", help="ply | pcd (labelled points), objects (JSON), colmap (model)."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output file or folder (default: inside the results folder)."),
+) -> None:
+    """Export the semantic point map, the objects, or a COLMAP model from a results folder."""
+    from maps.export import export as run_export
+
+    typer.echo(str(run_export(result_dir, fmt.value, out)))
 
 
 @app.command()

@@ -11,6 +11,8 @@ from typing import Any
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from maps.semantic_map import SemanticConfig
+from nets.detector import DetectorConfig
 from slam.errors import ConfigError
 from slam.system import SlamConfig
 
@@ -56,6 +58,11 @@ class RunConfig(BaseModel):
     """Geometric core: depth source and frontend."""
     output: OutputConfig = OutputConfig()
     """Results folder."""
+    detector: DetectorConfig = DetectorConfig()
+    """Detector run on keyframes for the semantic map (``name: none`` turns the semantic map off;
+    ``name: oracle`` uses the synthetic scene's ground-truth boxes, a stand-in for tests and demos)."""
+    semantic: SemanticConfig = SemanticConfig()
+    """Label fusion and object instances."""
 
 
 def _deep_update(base: dict, over: dict) -> dict:

@@ -54,6 +54,33 @@ def build_predictor(cfg: RunConfig):
     return load_depth_predictor(cfg.slam.depth.weights)
 
 
+def build_semantic_map(cfg: RunConfig, camera, system: SlamSystem):
+    """The semantic map with the configured detector, attached to ``system``; None when turned off.
+
+    A detector whose weights are missing is a warning, not a failure: the run goes on without labels.
+    """
+    name = cfg.detector.name
+    if name == "none":
+        return None
+    from maps.semantic_map import SemanticMap
+    from slam.errors import SemslamError
+
+    if name == "oracle":
+        from maps.oracle import OracleDetector
+
+        log.warning("semantic map uses the oracle stand-in (ground-truth boxes of the synthetic scene), not a detector")
+        detector = OracleDetector()
+    else:
+        from nets.detector import build_detector
+
+        try:
+            detector = build_detector(cfg.detector)
+        except SemslamError as e:
+            log.warning("no semantic map: %s", e)
+            return None
+    return SemanticMap(cfg.semantic, detector, camera).attach(system)
+
+
 class Pipeline:
     """One SLAM run over a dataset."""
 
@@ -69,6 +96,7 @@ class Pipeline:
         stop = n if d.n_frames is None else min(n, d.start + d.n_frames)
         self.indices = range(d.start, stop)
         self.system = SlamSystem(cfg.slam, self.dataset.camera, predictor=build_predictor(cfg))
+        self.semantic = build_semantic_map(cfg, self.dataset.camera, self.system)
         self.viewer = viewer or NullViewer()
         self.trajectory: list[tuple[int, float, np.ndarray, int, np.ndarray]] = []
         """Per frame: (index, timestamp_s, T_world_cam as tracked, reference keyframe id, T_kf_cam)."""
@@ -108,6 +136,8 @@ class Pipeline:
                     writer.keyframe(kfs[result.keyframe_id])
                     if result.keyframe_id % cfg.output.map_every_n_keyframes == 0:
                         writer.map_points(self.system.frontend.map)
+                        if self.semantic is not None:
+                            self.semantic.write(writer.dir)
                 ref = kfs[-1] if kfs else None
                 T_kf_cam = inv_se3(ref.T_world_cam) @ result.T_world_cam if ref else np.eye(4)
                 self.trajectory.append((i, result.timestamp_s, result.T_world_cam, ref.id if ref else -1, T_kf_cam))
@@ -154,6 +184,9 @@ class Pipeline:
                     metrics["trajectory"] = evaluate(ts, poses, ds.timestamps_s[sl], ds.gt_poses[sl])
                 except SemslamError as e:
                     log.warning("evaluation failed: %s", e)
+            if self.semantic is not None:
+                self.semantic.write(writer.dir)
+                metrics["semantic"] = self.semantic.summary()
             summary.metrics = metrics
             writer.metrics(metrics)
         writer.close()

@@ -118,10 +118,8 @@ class RerunViewerConfig(BaseModel):
     jpeg_quality: int | None = Field(85, ge=1, le=100)
     """Log images as JPEG of this quality (about 1 ms and 60 KB for 640x480); None logs raw pixels (900 KB)."""
     log_depth: bool = True
-    """Log the depth image used by tracking."""
-    depth_png: bool = True
-    """Log depth as a 16-bit PNG of millimetres (lossless to 1 mm, clipped at 65.5 m; about 6 ms and 70 KB
-    for 640x480); False logs raw float32 metres (1.2 MB)."""
+    """Log the depth image used by tracking, as 16-bit millimetres (clipped at 65.5 m), which rerun's
+    file compression takes to about 100 KB for 640x480 at a third of the CPU of a PNG encoder."""
     map_every_n_keyframes: int = Field(1, ge=1)
     """Re-log the whole map every this-many keyframes (and after every correction)."""
     max_map_points: int | None = Field(300_000, ge=1)
@@ -176,7 +174,7 @@ def _field(obj: Any, *names: str, default: Any = None) -> Any:
 
 def _frustum_strips(K: np.ndarray, width: int, height: int, depth_m: float) -> list[np.ndarray]:
     """Pyramid of a pinhole camera in its own frame: 4 edges from the centre and the far rectangle."""
-    corners_px = np.array([[0, 0], [width, 0], [width, height], [0, height]], np.float64)
+    corners_px = np.array([[0, 0], [width, 0], [width, height], [0, height]], np.float64) - 0.5  # pixel edges, OpenCV
     xy = (corners_px - K[:2, 2]) / np.array([K[0, 0], K[1, 1]])
     c = np.concatenate([xy * depth_m, np.full((4, 1), depth_m)], axis=1).astype(np.float32)
     o = np.zeros(3, np.float32)
@@ -457,9 +455,11 @@ class RerunViewer:
     def _set_frustum(self, depth_m: float) -> None:
         cam = self._camera
         self._frustum = _frustum_strips(cam.K, cam.width, cam.height, depth_m)
+        # rerun puts pixel centres at +0.5 (OpenCV: at integers); the image is also scaled by s.
         s = self._scale
         K = cam.K.copy()
-        K[:2] *= s
+        K[:2, :2] *= s
+        K[:2, 2] = (K[:2, 2] + 0.5) * s
         self.rec.log("world/camera", rr.Pinhole(
             image_from_camera=K, resolution=[round(cam.width * s), round(cam.height * s)], camera_xyz=rr.ViewCoordinates.RDF,
             image_plane_distance=depth_m * 1.5, color=_CAMERA_RGB, line_width=rr.Radius.ui_points(1.5)), static=True)
@@ -484,15 +484,11 @@ class RerunViewer:
         uv = np.asarray(result.keypoints_uv, np.float32).reshape(-1, 2)
         tracked = np.asarray(result.tracked, bool).reshape(-1)
         colors = np.where(tracked[:, None], _TRACKED_RGB, _UNTRACKED_RGB)
-        rec.log("world/camera/keypoints", rr.Points2D((uv + 0.5) * s - 0.5, colors=colors, radii=rr.Radius.ui_points(2.5), draw_order=20.0))
+        rec.log("world/camera/keypoints", rr.Points2D((uv + 0.5) * s, colors=colors, radii=rr.Radius.ui_points(2.5), draw_order=20.0))
         if self.cfg.log_depth and depth_m is not None:
             depth = self._resize(np.asarray(depth_m, np.float32), cv2.INTER_NEAREST)
-            if self.cfg.depth_png:
-                mm = np.clip(depth * 1000.0 + 0.5, 0, 65535).astype(np.uint16)
-                ok, buf = cv2.imencode(".png", mm, [cv2.IMWRITE_PNG_COMPRESSION, 1])
-                rec.log("world/camera/depth", rr.EncodedDepthImage(buf.tobytes(), media_type="image/png", meter=1000.0))
-            else:
-                rec.log("world/camera/depth", rr.DepthImage(depth, meter=1.0))
+            mm = np.clip(depth * 1000.0 + 0.5, 0, 65535).astype(np.uint16)
+            rec.log("world/camera/depth", rr.DepthImage(mm, meter=1000.0))
         ann = getattr(frame, "annotations", None)
         if self.cfg.show_gt_boxes and ann and "boxes_xyxy" in ann:
             boxes = np.asarray(ann["boxes_xyxy"], np.float32).reshape(-1, 4) * s
@@ -639,10 +635,9 @@ class RerunViewer:
         if mp is not None:
             rec.log("plots/map/points", rr.Scalars(float(mp.n_alive)))
         loops = self._guard("loops", self._loop_records, state) or []
-        if loops or self._n_loops_logged >= 0:
-            n_acc = sum(a for _, _, a in loops)
-            rec.log("plots/loops/accepted", rr.Scalars(float(n_acc)))
-            rec.log("plots/loops/rejected", rr.Scalars(float(len(loops) - n_acc)))
+        n_acc = sum(a for _, _, a in loops)
+        rec.log("plots/loops/accepted", rr.Scalars(float(n_acc)))
+        rec.log("plots/loops/rejected", rr.Scalars(float(len(loops) - n_acc)))
         for k, v in {**result.timings_ms, "viewer": self._viewer_ms}.items():
             rec.log(f"plots/timing_ms/{k}", rr.Scalars(float(v)))
         n = self._n_poses

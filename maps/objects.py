@@ -32,7 +32,7 @@ class ObjectsConfig(BaseModel):
     """Two labelled points of a class are neighbours closer than this."""
     require_coobservation: bool = True
     """Neighbours are linked only if they fell inside the same detection of at least one keyframe."""
-    min_points: int = Field(12, ge=1)
+    min_points: int = Field(25, ge=1)
     """Components with fewer points are not instances."""
     box_quantile: float = Field(0.02, ge=0, lt=0.5)
     """Box extents along the principal axes span these quantiles of the points (0 = min/max)."""

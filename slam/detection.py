@@ -33,6 +33,7 @@ class Detections:
     source: str = ""
     """Which detector produced them (``oracle`` marks ground-truth stand-ins)."""
     extras: dict = field(default_factory=dict)
+    """Detector-specific per-detection arrays (K,) (the oracle's ``instance_ids``), subset by ``select``."""
 
     def __post_init__(self) -> None:
         self.boxes_xyxy = np.asarray(self.boxes_xyxy, np.float32).reshape(-1, 4)
@@ -58,8 +59,10 @@ class Detections:
     def select(self, keep: np.ndarray) -> "Detections":
         """The subset ``keep`` ((K,) bool mask or index array)."""
         keep = np.asarray(keep)
+        k = len(self)
+        extras = {n: (v[keep] if isinstance(v, np.ndarray) and len(v) == k else v) for n, v in self.extras.items()}
         return Detections(self.boxes_xyxy[keep], self.class_ids[keep], self.scores[keep], self.class_names,
-                          None if self.masks is None else self.masks[keep], self.source, dict(self.extras))
+                          None if self.masks is None else self.masks[keep], self.source, extras)
 
     def filtered(self, score_floor: float = 0.0, classes: list[str] | None = None) -> "Detections":
         """Detections scoring at least ``score_floor`` whose class is in ``classes`` (canonical names; None = all)."""
