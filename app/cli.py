@@ -248,6 +248,100 @@ def bench_frontend(
     run_bench(path, sequence)
 
 
+train_app = typer.Typer(help="Train the learned parts (configs are YAML over the defaults in code).", no_args_is_help=True)
+app.add_typer(train_app, name="train")
+
+
+def _train_config(cls, config: Optional[Path], sets: list[str]):
+    """``cls`` defaults <- YAML ``config`` <- ``--set key.sub=value`` flags, validated."""
+    import yaml
+    from pydantic import ValidationError
+
+    from slam.errors import ConfigError
+
+    data: dict = {}
+    if config is not None:
+        if not config.is_file():
+            raise ConfigError(f"{config}: config file not found")
+        data = yaml.safe_load(config.read_text()) or {}
+    for kv in sets:
+        if "=" not in kv:
+            raise ConfigError(f"--set {kv!r}: expected KEY=VALUE")
+        k, v = kv.split("=", 1)
+        d = data
+        *head, last = k.split(".")
+        for h in head:
+            d = d.setdefault(h, {})
+        d[last] = yaml.safe_load(v)
+    try:
+        return cls.model_validate(data)
+    except ValidationError as e:
+        err = e.errors()[0]
+        raise ConfigError(f"{config or '--set'}: {'.'.join(map(str, err['loc']))}: {err['msg']}") from None
+
+
+_CONFIG_OPT = typer.Option(None, "--config", "-c", help="YAML training config.")
+
+
+@train_app.command("metricnet")
+def train_metricnet_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE.")) -> None:
+    """MetricNet (seed 001) on place pairs from posed sequences or a loop ground-truth matrix."""
+    from nets.train_metricnet import MetricNetTrainConfig, train_metricnet
+
+    typer.echo(str(train_metricnet(_train_config(MetricNetTrainConfig, config, set_))))
+
+
+@train_app.command("detector")
+def train_detector_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE.")) -> None:
+    """Fine-tune Faster R-CNN on a Pascal VOC folder with seed 004's two-stage schedule."""
+    from nets.train_detector import TrainDetectorConfig, train_detector
+
+    typer.echo(train_detector(_train_config(TrainDetectorConfig, config, set_)).eval_report())
+
+
+@train_app.command("depth")
+def train_depth_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE.")) -> None:
+    """The depth network (FCN-8s or the MobileNetV2 variant), supervised or self-supervised."""
+    from nets.train_depth import TrainDepthConfig, train_depth
+
+    typer.echo(str(train_depth(_train_config(TrainDepthConfig, config, set_))))
+
+
+@app.command("eval-loops")
+def eval_loops_cmd(
+    dataset_dir: Path = typer.Argument(Path("../shared/data/rtabmap_loop_closure_samples"), help="Images + loop GT matrix."),
+    backbone: str = typer.Option("mobilenet_v2", "--backbone"),
+    layer: Optional[str] = typer.Option(None, "--layer", help="Backbone layer to tap (default per backbone)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A trained MetricNet checkpoint."),
+    min_gap: int = typer.Option(10, "--min-gap", help="Only pairs i - j > this count."),
+    out_dir: Path = typer.Option(Path("results/eval-loops"), "--out-dir", "-o"),
+) -> None:
+    """Loop detection PR curve, AP and max recall at 100 % precision for every MetricNet variant."""
+    import json
+
+    from nets.eval_loops import eval_loops
+
+    rep = eval_loops(dataset_dir, backbone=backbone, layer=layer, out_dir=out_dir, min_gap=min_gap,
+                     checkpoint=str(checkpoint) if checkpoint else None)
+    typer.echo(json.dumps(rep, indent=1, default=str)[:4000])
+
+
+@bench_app.command("metricnet")
+def bench_metricnet_cmd() -> None:
+    """MetricNet speed: feature extraction, per-pair score, query time against database size."""
+    from nets.bench_metricnet import bench_metricnet, format_bench
+
+    typer.echo(format_bench(bench_metricnet()))
+
+
+@bench_app.command("detectors")
+def bench_detectors_cmd(images: Optional[Path] = typer.Argument(None, help="Folder of images to time on.")) -> None:
+    """Detector ms per image, parameters, MACs; VOC mAP of the trained ones on the synthetic scene."""
+    from nets.bench_detectors import bench_detectors, format_bench
+
+    typer.echo(format_bench(bench_detectors(images)))
+
+
 def main() -> None:
     from slam.errors import SemslamError
 

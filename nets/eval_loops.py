@@ -109,7 +109,7 @@ def score_all_pairs(encoder: MetricNetPlaceEncoder, F: torch.Tensor) -> np.ndarr
 
     F: (N, C, h, w) trunk maps of the N images. The encoder's database is reset.
     """
-    desc = encoder.describe_features(F)
+    desc = encoder.descriptors_from_features(F)
     encoder.db = type(encoder.db)(encoder.db.variant, encoder.db.dtype.name)
     encoder.db.add_many(np.arange(len(desc)), desc)
     return np.stack([encoder.query(d)[1] for d in desc])
@@ -156,12 +156,14 @@ def eval_loops(
     if gt[~mask].any():
         logger.warning("%d ground-truth loops are closer than min_gap=%d and are not counted", int(gt[~mask].sum()), min_gap)
 
+    torch.manual_seed(0)  # a random-init trunk is the same one on every call
     if checkpoint is not None:
         trunk_model = load_metricnet(checkpoint)
     else:
         trunk_model = MetricNet(backbone, layer, 2, "metricnet", weights)
     F = _trunk_maps(trunk_model, rgbs)
-    trunk = f"{trunk_model.backbone}/{trunk_model.layer} ({'trained' if checkpoint else ('imagenet' if trunk_model.pretrained else 'RANDOM init')})"
+    origin = "trained" if checkpoint else ("imagenet" if trunk_model.pretrained else "RANDOM init")
+    trunk = f"{trunk_model.backbone}/{trunk_model.layer} ({origin})"
 
     F_pca = None if pca_dim is None or pca_fit_rgbs is None else _trunk_maps(trunk_model, pca_fit_rgbs)
     results: dict[str, dict] = {}
@@ -169,8 +171,10 @@ def eval_loops(
         trunk_model.set_variant(name)
         enc = MetricNetPlaceEncoder(trunk_model, fp16=fp16)
         if F_pca is not None:
-            fit = enc.describe_features(F_pca)
-            enc.pca_basis = torch.from_numpy(fit_pca_basis(fit.reshape(-1, fit.shape[-1]), min(pca_dim, *fit.reshape(-1, fit.shape[-1]).shape)))
+            # Fitted per variant: patch and whole-map descriptors live in different spaces.
+            fit = enc.descriptors_from_features(F_pca)
+            fit = fit.reshape(-1, fit.shape[-1])
+            enc.pca_basis = torch.from_numpy(fit_pca_basis(fit, min(pca_dim, *fit.shape)))
         scores = score_all_pairs(enc, F)[mask]
         curve = pr_curve(scores, labels)
         results[name] = {

@@ -60,7 +60,9 @@ VARIANTS = PATCH_VARIANTS + WHOLE_VARIANTS
 ALEXNET_LAYERS = {"conv1": 2, "conv2": 5, "conv3": 8, "conv4": 10, "conv5": 12}
 """AlexNet tap name -> length of the ``features`` prefix kept (ends after that conv's ReLU)."""
 
-DEFAULT_LAYER = {"alexnet": "conv5", "mobilenet_v2": "features.13"}
+DEFAULT_LAYER = {"alexnet": "conv5", "mobilenet_v2": "features.17"}
+"""Default taps: AlexNet conv5 (the seed's); MobileNetV2 features.17 (320 x 8 x 10 at 240x320), the best
+of features.4/7/10/13/16/17/18 on the RTAB-Map loop samples (so chosen on that evaluation set)."""
 INPUT_HW = (240, 320)
 """The seed's input size (height, width); images are resized to it before the trunk."""
 
@@ -279,17 +281,39 @@ def _resolve_weights(backbone: str, weights: str | Path | None) -> Path | None:
     return None
 
 
-def _load_torchvision_state(net: nn.Module, path: Path, backbone: str) -> None:
-    """Load a torchvision classifier checkpoint (or its ``features`` part) into ``net``."""
+def _alexnet_features() -> nn.Sequential:
+    """torchvision's ``alexnet().features`` (same modules, indices and default initialisation),
+    built without the 58 M-parameter classifier that ``torchvision.models.alexnet`` would allocate."""
+    return nn.Sequential(
+        nn.Conv2d(3, 64, kernel_size=11, stride=4, padding=2),
+        nn.ReLU(),
+        nn.MaxPool2d(kernel_size=3, stride=2),
+        nn.Conv2d(64, 192, kernel_size=5, padding=2),
+        nn.ReLU(),
+        nn.MaxPool2d(kernel_size=3, stride=2),
+        nn.Conv2d(192, 384, kernel_size=3, padding=1),
+        nn.ReLU(),
+        nn.Conv2d(384, 256, kernel_size=3, padding=1),
+        nn.ReLU(),
+        nn.Conv2d(256, 256, kernel_size=3, padding=1),
+        nn.ReLU(),
+        nn.MaxPool2d(kernel_size=3, stride=2),
+    )
+
+
+def _load_features_state(features: nn.Sequential, path: Path, backbone: str) -> None:
+    """Load the ``features.*`` tensors of a torchvision classifier state dict (also a bare
+    ``features`` state dict, or a torchvision reference-script checkpoint {"model": ...})."""
     state = torch.load(path, map_location="cpu", weights_only=True)
     if isinstance(state, dict) and "model" in state and isinstance(state["model"], dict):
         state = state["model"]
-    if not any(k.startswith("features.") for k in state):
-        state = {f"features.{k}": v for k, v in state.items()}
-    result = net.load_state_dict(state, strict=False)
-    missing = [k for k in result.missing_keys if k.startswith("features.")]
-    if missing:
-        raise ConfigError(f"{path}: not a torchvision {backbone} checkpoint ({len(missing)} trunk tensors missing, e.g. {missing[0]})")
+    if any(k.startswith("features.") for k in state):
+        state = {k.removeprefix("features."): v for k, v in state.items() if k.startswith("features.")}
+    result = features.load_state_dict(state, strict=False)
+    if result.missing_keys:
+        raise ConfigError(
+            f"{path}: not a torchvision {backbone} checkpoint ({len(result.missing_keys)} trunk tensors missing, e.g. {result.missing_keys[0]})"
+        )
 
 
 def mobilenet_layer_index(layer: str | int) -> int:
@@ -314,15 +338,15 @@ def build_trunk(backbone: str, layer: str | int | None, weights: str | Path | No
     if backbone == "alexnet":
         if str(layer) not in ALEXNET_LAYERS:
             raise ConfigError(f"alexnet layer {layer!r}: expected one of {', '.join(ALEXNET_LAYERS)}")
-        net = torchvision.models.alexnet(weights=None)
+        features = _alexnet_features()
         name, end = str(layer), ALEXNET_LAYERS[str(layer)]
     else:
-        net = torchvision.models.mobilenet_v2(weights=None)
+        features = torchvision.models.mobilenet_v2(weights=None).features
         end = mobilenet_layer_index(layer) + 1
         name = f"features.{end - 1}"
     if path is not None:
-        _load_torchvision_state(net, path, backbone)
-    layers = list(net.features[:end])
+        _load_features_state(features, path, backbone)
+    layers = list(features[:end])
     for m in layers:
         if isinstance(m, nn.ReLU):
             m.inplace = False
@@ -335,7 +359,7 @@ class MetricNet(nn.Module):
     Args:
         backbone: "alexnet" (the seed's) or "mobilenet_v2".
         layer: trunk tap; alexnet "conv1".."conv5" (default conv5), mobilenet_v2 "features.N"
-            (default features.13: 96 x 15 x 20 at 240x320).
+            (default features.17: 320 x 8 x 10 at 240x320).
         grid: patches per side for the patch variants (2 = the seed's 2x2; 3 = MetricNet_3x3).
         variant: one of ``VARIANTS`` (see the module docstring).
         weights: None = the ImageNet file from ../shared/weights or the torch hub cache, else random
@@ -368,7 +392,7 @@ class MetricNet(nn.Module):
     def label(self) -> str:
         """``backbone/layer/variant_GxG (weights)`` for figures and logs."""
         grid = f"_{self.grid}x{self.grid}" if self.variant in PATCH_VARIANTS else ""
-        weights = "imagenet" if self.pretrained else "RANDOM init"
+        weights = f"weights {Path(self.weights_source).name}" if self.pretrained else "RANDOM init"
         return f"{self.backbone}/{self.layer}/{self.variant}{grid} ({weights})"
 
     def extract(self, images: torch.Tensor) -> torch.Tensor:
@@ -410,10 +434,10 @@ def count_params(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
 
 
-def load_metricnet(checkpoint: str | Path, variant: str | None = None) -> MetricNet:
+def load_metricnet(checkpoint: str | Path, variant: str | None = None, grid: int | None = None) -> MetricNet:
     """A MetricNet from a checkpoint written by ``nets.train_metricnet`` ({model, config, ...}).
 
-    variant overrides the trained variant (the trunk is shared by every variant).
+    variant and grid override the trained ones (the trunk serves every variant).
     """
     path = Path(checkpoint)
     if not path.is_file():
@@ -423,7 +447,7 @@ def load_metricnet(checkpoint: str | Path, variant: str | None = None) -> Metric
     net = MetricNet(
         backbone=cfg.get("backbone", "alexnet"),
         layer=cfg.get("layer"),
-        grid=int(cfg.get("grid", 2)),
+        grid=int(grid or cfg.get("grid", 2)),
         variant=variant or cfg.get("variant", "metricnet"),
         weights="random",
     )

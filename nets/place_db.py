@@ -2,10 +2,10 @@
 
 Each keyframe's descriptor is stored once as unit rows (N, P, D) (P = grid^2 patch vectors, or 1 for
 the whole-map variants) plus their norms (N, P). A query computes the N similarity matrices in one
-matrix product (``einsum("pd,nqd->npq")``, i.e. (N P, D) x (D, P)) and the variant's score
+matrix product ((P, D) x (D, N P)) and the variant's score
 formula on all of them at once, so its cost grows linearly with N and has no Python loop over
-keyframes. Storage can be float16 (half the bytes; the product then runs in float32 on chunks of
-``chunk`` keyframes) and/or projected on a PCA basis fitted beforehand on other images
+keyframes. Storage can be float16 (half the bytes and, the query being memory-bound, half the
+time; the product runs in float16, about 5e-4 relative error) and/or projected on a PCA basis fitted beforehand on other images
 (``fit_pca_basis``): D -> k per patch, dot products approximately kept.
 """
 
@@ -76,13 +76,11 @@ class PlaceDatabase:
     Args:
         variant: the MetricNet variant whose score formula is applied (see ``nets.metricnet``).
         dtype: storage type of the unit rows, "float32" or "float16".
-        chunk: keyframes per product when the storage is float16 (upcast chunk by chunk).
     """
 
-    def __init__(self, variant: str, dtype: Literal["float32", "float16"] = "float32", chunk: int = 4096) -> None:
+    def __init__(self, variant: str, dtype: Literal["float32", "float16"] = "float32") -> None:
         self.variant = variant
         self.dtype = np.dtype(dtype)
-        self.chunk = int(chunk)
         self._units: np.ndarray | None = None  # (capacity, P, D)
         self._norms: np.ndarray | None = None  # (capacity, P) float32
         self._ids = np.zeros(0, dtype=np.int64)
@@ -143,21 +141,20 @@ class PlaceDatabase:
         units = torch.from_numpy(self._units[: self._n])
         norms = torch.from_numpy(self._norms[: self._n])
         with torch.no_grad():
-            if self.dtype == np.float32:
-                scores = self._scores(q, qn, units, norms)
-            else:
-                scores = torch.cat(
-                    [
-                        self._scores(q, qn, units[s : s + self.chunk].float(), norms[s : s + self.chunk])
-                        for s in range(0, self._n, self.chunk)
-                    ]
-                )
+            M = self._matrices(q.to(units.dtype), units)
+            scores = scores_from_matrices(M, self.variant, qn[None], norms)
         return self._ids[: self._n].copy(), scores.numpy().astype(np.float32)
 
-    def _scores(self, q: torch.Tensor, qn: torch.Tensor, units: torch.Tensor, norms: torch.Tensor) -> torch.Tensor:
-        """q (P, D), qn (P,), units (N, P, D), norms (N, P) -> (N,) scores."""
-        M = torch.einsum("pd,nqd->npq", q, units).clamp(0.0, 1.0)
-        return scores_from_matrices(M, self.variant, qn[None], norms)
+    @staticmethod
+    def _matrices(q: torch.Tensor, units: torch.Tensor) -> torch.Tensor:
+        """q (P, D), units (N, P, D) of one dtype -> (N, P, P) float32, M[n, i, j] = <q_i, s_nj>.
+
+        One (P, D) x (D, N P) product over the stored rows as they lie in memory (no copy): the
+        query is memory-bound, so float16 storage also halves its time.
+        """
+        N, P, D = units.shape
+        M = (q @ units.view(N * P, D).T).view(q.shape[0], N, P).permute(1, 0, 2)
+        return M.float().clamp(0.0, 1.0)
 
 
 class MetricNetEncoderConfig(BaseModel):
@@ -221,7 +218,7 @@ class MetricNetPlaceEncoder:
     def variant(self) -> str:
         return self.model.variant
 
-    def describe_features(self, F: torch.Tensor) -> np.ndarray:
+    def descriptors_from_features(self, F: torch.Tensor) -> np.ndarray:
         """Descriptors from trunk maps F (B, C, h, w): (B, P, D or k) float32 (PCA applied)."""
         with torch.no_grad():
             desc = describe_features(F, self.model.variant, self.model.grid).float().cpu()
@@ -241,7 +238,7 @@ class MetricNetPlaceEncoder:
 
     def encode_batch(self, rgbs: Sequence[np.ndarray]) -> np.ndarray:
         """B images (H, W, 3) uint8 RGB -> (B, P, D) float32 descriptors."""
-        return self.describe_features(self.features(rgbs))
+        return self.descriptors_from_features(self.features(rgbs))
 
     def encode(self, rgb: np.ndarray) -> np.ndarray:
         """One image (H, W, 3) uint8 RGB -> (P, D) float32 descriptor."""
@@ -263,7 +260,7 @@ def build_metricnet_encoder(cfg: MetricNetEncoderConfig | None = None) -> Metric
     """The place encoder described by ``cfg`` (defaults: ImageNet MobileNetV2, MetricNet 2x2)."""
     cfg = cfg or MetricNetEncoderConfig()
     if cfg.checkpoint:
-        model = load_metricnet(cfg.checkpoint, variant=cfg.variant)
+        model = load_metricnet(cfg.checkpoint, variant=cfg.variant, grid=cfg.grid)
     else:
         model = MetricNet(cfg.backbone, cfg.layer, cfg.grid, cfg.variant, cfg.weights)
     basis = None

@@ -129,7 +129,7 @@ class MetricNetTrainConfig(BaseModel):
     out_dir: str = "results/train_metricnet"
     """Folder for last.pt, best.pt, config.json, history.json."""
     resume: str | None = None
-    """A last.pt to continue from (its config must match)."""
+    """A last.pt to continue from (its config must match, except epochs, patience and out_dir)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -340,6 +340,10 @@ def train_metricnet(cfg: MetricNetTrainConfig, progress: bool = True) -> Path:
     start_epoch, best_ap, best_loss, history, bad_epochs = 0, -1.0, math.inf, [], 0
     if cfg.resume:
         ckpt = torch.load(cfg.resume, map_location="cpu", weights_only=True)
+        mine = {**cfg.model_dump(), **model.config()}
+        changed = sorted(k for k, v in ckpt["config"].items() if k not in ("epochs", "resume", "out_dir", "patience") and mine.get(k) != v)
+        if changed:
+            raise ConfigError(f"{cfg.resume}: resuming with a different config ({', '.join(changed)}); start a new run instead")
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         sched.load_state_dict(ckpt["lr_scheduler"])

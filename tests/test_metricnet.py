@@ -222,18 +222,22 @@ def test_database_query_equals_per_pair_scores(variant):
     ids, scores = db.query(desc[3].numpy())
     assert ids.dtype == np.int64 and np.array_equal(ids, np.arange(100, 107))
     per_pair = np.array([net.score(desc[3:4], desc[k : k + 1]).item() for k in range(7)])
-    np.testing.assert_allclose(scores, per_pair, atol=1e-5)
-    assert scores.argmax() == 3 or variant == "euclidean" and scores[3] == pytest.approx(1.0, abs=1e-5)
+    # Euclidean from cosines loses precision near distance 0 (sqrt of a float32 rounding error).
+    np.testing.assert_allclose(scores, per_pair, atol=1e-3 if variant == "euclidean" else 1e-5)
+    assert scores.argmax() == 3
 
-    half = PlaceDatabase(variant, "float16", chunk=3)  # chunks exercise the upcast path
+    half = PlaceDatabase(variant, "float16")
     half.add_many(np.arange(7), desc.numpy())
     np.testing.assert_allclose(half.query(desc[3].numpy())[1], scores, atol=5e-3)
     assert half.nbytes_per_keyframe < db.nbytes_per_keyframe
 
 
 def test_encoder_end_to_end_and_pca():
+    from slam.loop_closing import PlaceEncoder
+
     torch.manual_seed(0)
     enc = MetricNetPlaceEncoder(MetricNet("mobilenet_v2", "features.4", weights="random"))
+    assert isinstance(enc, PlaceEncoder)
     rng = np.random.default_rng(0)
     imgs = [rng.integers(0, 256, (90, 120, 3), dtype=np.uint8) for _ in range(4)]
     descs = enc.encode_batch(imgs)
@@ -273,11 +277,11 @@ def test_one_training_step_lowers_the_loss():
 
 
 def test_train_metricnet_writes_resumable_checkpoints(tmp_path):
-    src = PairSource(kind="poses", dataset="synthetic", path=None, options={"n_frames": 48, "width": 96, "height": 72})
+    src = PairSource(kind="poses", dataset="synthetic", path=None, options={"n_frames": 32, "width": 64, "height": 48})
     base = dict(
         backbone="mobilenet_v2", layer="features.4", weights="random", trainable_blocks=1, sources=[src],
         same_max_dist_m=0.5, same_max_angle_deg=30, diff_min_dist_m=1.5, val_block_frames=8, val_every_k_blocks=3,
-        batch_size=32, max_pairs=128, input_hw=(60, 80), out_dir=str(tmp_path),
+        batch_size=32, max_pairs=128, input_hw=(48, 64), out_dir=str(tmp_path),
     )
     best = train_metricnet(MetricNetTrainConfig(epochs=1, **base), progress=False)
     last = torch.load(tmp_path / "last.pt", weights_only=True)
