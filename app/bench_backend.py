@@ -49,6 +49,8 @@ def bench_graph(n_keyframes: int = 5000, n_loops: int = 100, seed: int = 0) -> d
       graduated LM, chi-square pruning);
     - ``one_loop_ms``: one more loop on the finished 5000 + 100 graph (the online case);
     - ``keyframe_after_loop_ms``: the next keyframe, whose ISAM2 restarts from the LM solution.
+
+    Each ``*_ms`` has a ``*_cpu_ms`` twin (process CPU time, all threads).
     """
     from slam.pose_graph import PoseGraph, PoseGraphConfig
     import gtsam
@@ -71,24 +73,24 @@ def bench_graph(n_keyframes: int = 5000, n_loops: int = 100, seed: int = 0) -> d
     for j in js[:-1]:
         i = int(j - lap * rng.integers(1, max(2, j // lap + 1)))
         g.add_loop(i, int(j), noisy(np.linalg.inv(gt[i]) @ gt[j], 0.002, 0.02), optimize=False)
-    t0 = time.perf_counter()
-    res = g.optimize()
-    loops_ms = (time.perf_counter() - t0) * 1000.0
+
+    def timed(fn):
+        t, c = time.perf_counter(), time.process_time()
+        out = fn()
+        return (time.perf_counter() - t) * 1000.0, (time.process_time() - c) * 1000.0, out
+
+    loops_ms, loops_cpu, res = timed(g.optimize)
     j = int(js[-1])
-    t0 = time.perf_counter()
-    g.add_loop(j - lap, j, noisy(np.linalg.inv(gt[j - lap]) @ gt[j], 0.002, 0.02))
-    one_ms = (time.perf_counter() - t0) * 1000.0
-    t0 = time.perf_counter()
-    g.add_keyframe(n_keyframes, np.eye(4), T_prev_kf=np.linalg.inv(gt[n_keyframes - 1]) @ gt[n_keyframes])
-    after_ms = (time.perf_counter() - t0) * 1000.0
-    t0 = time.perf_counter()
-    g.add_keyframe(n_keyframes + 1, np.eye(4), T_prev_kf=np.linalg.inv(gt[n_keyframes]) @ gt[n_keyframes + 1])
-    next_ms = (time.perf_counter() - t0) * 1000.0
+    one_ms, one_cpu, _ = timed(lambda: g.add_loop(j - lap, j, noisy(np.linalg.inv(gt[j - lap]) @ gt[j], 0.002, 0.02)))
+    k = n_keyframes
+    after_ms, after_cpu, _ = timed(lambda: g.add_keyframe(k, np.eye(4), T_prev_kf=np.linalg.inv(gt[k - 1]) @ gt[k]))
+    next_ms, next_cpu, _ = timed(lambda: g.add_keyframe(k + 1, np.eye(4), T_prev_kf=np.linalg.inv(gt[k]) @ gt[k + 1]))
     return {
         "keyframes": n_keyframes, "loops": len(g.active_loops), "loops_pruned": len(res.pruned),
         "isam_ms_per_keyframe": build_s * 1000.0 / n_keyframes, "loops_solve_ms": loops_ms,
-        "loops_solve_lm_iterations": res.iterations, "one_loop_ms": one_ms,
-        "keyframe_after_loop_ms": after_ms, "keyframe_ms": next_ms,
+        "loops_solve_cpu_ms": loops_cpu, "loops_solve_lm_iterations": res.iterations, "one_loop_ms": one_ms,
+        "one_loop_cpu_ms": one_cpu, "keyframe_after_loop_ms": after_ms, "keyframe_after_loop_cpu_ms": after_cpu,
+        "keyframe_ms": next_ms, "keyframe_cpu_ms": next_cpu,
     }
 
 
@@ -123,10 +125,12 @@ def bench_backend(n_keyframes: int = 5000, n_loops: int = 100, repeats: int = 20
         t.add_column("ms", justify="right")
         t.add_column("target", justify="right")
         t.add_row("ISAM2 keyframe update (mean over the build)", f"{graph['isam_ms_per_keyframe']:.2f}", "")
-        t.add_row(f"{n_loops} loops added + full re-solve ({graph['loops_solve_lm_iterations']} LM it.)", f"{graph['loops_solve_ms']:.0f}", "< 1000")
-        t.add_row("one more loop + full re-solve", f"{graph['one_loop_ms']:.0f}", "< 1000")
-        t.add_row("next keyframe (ISAM2 restarts from LM)", f"{graph['keyframe_after_loop_ms']:.0f}", "")
-        t.add_row("keyframe after that", f"{graph['keyframe_ms']:.1f}", "")
+        t.add_row(f"{n_loops} loops added + full re-solve ({graph['loops_solve_lm_iterations']} LM it.), wall / CPU",
+                  f"{graph['loops_solve_ms']:.0f} / {graph['loops_solve_cpu_ms']:.0f}", "< 1000")
+        t.add_row("one more loop + full re-solve, wall / CPU", f"{graph['one_loop_ms']:.0f} / {graph['one_loop_cpu_ms']:.0f}", "< 1000")
+        t.add_row("next keyframe (ISAM2 restarts from LM), wall / CPU",
+                  f"{graph['keyframe_after_loop_ms']:.0f} / {graph['keyframe_after_loop_cpu_ms']:.0f}", "")
+        t.add_row("keyframe after that, wall / CPU", f"{graph['keyframe_ms']:.1f} / {graph['keyframe_cpu_ms']:.1f}", "")
         for mode in ("se3", "sim3"):
             v = verif[mode]
             t.add_row(f"verification {mode} ({v['inliers']} inliers, {verif['keypoints']} keypoints), wall min / median",

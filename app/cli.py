@@ -69,6 +69,12 @@ def _print_summary(summary) -> None:
     if sem:
         t.add_row("objects", f"{sem['objects']} ({sem['detector']}, {sem['detections']} detections on {sem['keyframes']} keyframes)")
     t.add_row("fps", f"{summary.fps:.1f}")
+    lp = (summary.metrics or {}).get("loops")
+    if lp:
+        t.add_row("loops", f"{lp['loops_accepted']} accepted / {lp['loops_rejected']} rejected of {lp['loops_proposed']} proposals")
+    before = (summary.metrics or {}).get("trajectory_before_loops")
+    if before:
+        t.add_row("ATE SE(3) before loops", f"{before['ate_se3']['rmse']:.4f} m")
     m = (summary.metrics or {}).get("trajectory")
     if m:
         t.add_row("ATE SE(3) rmse", f"{m['ate_se3']['rmse']:.4f} m")

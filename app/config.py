@@ -6,13 +6,14 @@ Unknown keys are errors so a typo fails loudly. Every run writes its resolved co
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from maps.semantic_map import SemanticConfig
 from nets.detector import DetectorConfig
+from slam.backend import BackendConfig
 from slam.errors import ConfigError
 from slam.system import SlamConfig
 
@@ -47,6 +48,23 @@ class OutputConfig(BaseModel):
     """Rewrite ``map_points.npz`` every this-many keyframes (and at the end)."""
 
 
+class LoopsConfig(BaseModel):
+    """Which place encoder proposes loops, and the graph type."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    encoder: Literal["auto", "gem", "metricnet", "none"] = "auto"
+    """auto: GeM over ImageNet MobileNetV2 features when those weights are found, else no loop closing;
+    gem; metricnet (seed 001; ``checkpoint`` for trained weights); none: pose graph without loops."""
+    weights: str | None = None
+    """MobileNetV2 feature weights for gem/metricnet (default: ../shared/weights/imagenet_mobilenet_v2)."""
+    checkpoint: str | None = None
+    """A trained MetricNet checkpoint (``semslam train metricnet``)."""
+    graph_mode: Literal["auto", "se3", "sim3"] = "auto"
+    """auto: Sim(3) when depth comes from the learned net (its scale drifts), SE(3) for sensor/stereo.
+    Overrides ``backend.pose_graph.mode``."""
+
+
 class RunConfig(BaseModel):
     """Everything ``semslam run`` uses."""
 
@@ -63,6 +81,10 @@ class RunConfig(BaseModel):
     ``name: oracle`` uses the synthetic scene's ground-truth boxes, a stand-in for tests and demos)."""
     semantic: SemanticConfig = SemanticConfig()
     """Label fusion and object instances."""
+    loops: LoopsConfig = LoopsConfig()
+    """Loop proposals."""
+    backend: BackendConfig = BackendConfig()
+    """Pose graph and loop verification."""
 
 
 def _deep_update(base: dict, over: dict) -> dict:

@@ -17,6 +17,7 @@ import numpy as np
 from app.config import RunConfig, dump_config
 from app.results import ResultsWriter, make_run_dir
 from app.viewer import NullViewer, Viewer
+from slam.backend import Backend
 from slam.datasets import Dataset, build_dataset
 from slam.errors import SemslamError
 from slam.geometry import inv_se3
@@ -81,6 +82,28 @@ def build_semantic_map(cfg: RunConfig, camera, system: SlamSystem):
     return SemanticMap(cfg.semantic, detector, camera).attach(system)
 
 
+def build_place_encoder(cfg: RunConfig):
+    """The configured place encoder for loop proposals, or None (loop closing off)."""
+    lc = cfg.loops
+    if lc.encoder == "none":
+        return None
+    if lc.encoder in ("auto", "gem"):
+        from nets.place_gem import DEFAULT_WEIGHTS, GemPlaceEncoder
+
+        path = Path(lc.weights) if lc.weights else DEFAULT_WEIGHTS
+        if not path.is_file():
+            if lc.encoder == "auto":
+                log.warning("no loop closing: place-encoder weights %s not found (see README, Weights)", path)
+                return None
+            from slam.errors import ConfigError
+
+            raise ConfigError(f"{path}: MobileNetV2 weights for the GeM place encoder not found")
+        return GemPlaceEncoder(path)
+    from nets.place_db import MetricNetEncoderConfig, build_metricnet_encoder
+
+    return build_metricnet_encoder(MetricNetEncoderConfig(weights=lc.weights, checkpoint=lc.checkpoint))
+
+
 class Pipeline:
     """One SLAM run over a dataset."""
 
@@ -97,23 +120,43 @@ class Pipeline:
         self.indices = range(d.start, stop)
         self.system = SlamSystem(cfg.slam, self.dataset.camera, predictor=build_predictor(cfg))
         self.semantic = build_semantic_map(cfg, self.dataset.camera, self.system)
+        mode = cfg.loops.graph_mode
+        if mode == "auto":
+            mode = "sim3" if cfg.slam.depth.source == "net" else "se3"
+        bcfg = cfg.backend.model_copy(update={"pose_graph": cfg.backend.pose_graph.model_copy(update={"mode": mode})})
+        self._writer: ResultsWriter | None = None
+        self.backend = Backend(bcfg, self.system.frontend, build_place_encoder(cfg), on_record=self._on_loop)
+        self.system.add_keyframe_listener(self.backend.on_keyframe)
         self.viewer = viewer or NullViewer()
         self.trajectory: list[tuple[int, float, np.ndarray, int, np.ndarray]] = []
         """Per frame: (index, timestamp_s, T_world_cam as tracked, reference keyframe id, T_kf_cam)."""
 
+    def _on_loop(self, row: dict) -> None:
+        if self._writer is not None:
+            self._writer.loop(row)
+        if self.semantic is not None and row.get("status") == "accepted":
+            self.semantic.on_correction()
+
+    def tracked_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """Timestamps (N,) and poses (N, 4, 4) of every processed frame as tracked (before loop corrections)."""
+        return (np.array([t for _, t, *_ in self.trajectory]),
+                np.array([T for _, _, T, *_ in self.trajectory]).reshape(-1, 4, 4))
+
     def final_poses(self) -> tuple[np.ndarray, np.ndarray]:
-        """Timestamps (N,) and poses (N, 4, 4) of every processed frame, following keyframe corrections."""
-        kfs = self.system.keyframes
-        ts, poses = [], []
-        for _, t, T, kf_id, T_kf_cam in self.trajectory:
-            ts.append(t)
-            poses.append(kfs[kf_id].T_world_cam @ T_kf_cam if kf_id >= 0 else T)
-        return np.array(ts), np.array(poses).reshape(-1, 4, 4)
+        """Timestamps (N,) and poses (N, 4, 4) of every processed frame, following pose-graph corrections."""
+        t_tracked, P_tracked = self.tracked_poses()
+        idx, poses = self.backend.trajectory()
+        if len(idx) != len(t_tracked):
+            # Frames before the first keyframe (no map yet) keep their tracked pose.
+            by_index = dict(zip(idx.tolist(), poses))
+            poses = np.array([by_index.get(i, P_tracked[k]) for k, (i, *_) in enumerate(self.trajectory)]).reshape(-1, 4, 4)
+        return t_tracked, poses
 
     def run(self, progress: bool = True) -> RunSummary:
         cfg, ds = self.cfg, self.dataset
         run_dir = make_run_dir(cfg.output.out_dir, ds.loader_name, ds.sequence or None)
         writer = ResultsWriter(run_dir)
+        self._writer = writer
         writer.write_config(dump_config(cfg))
         summary = RunSummary(run_dir)
         gt = None
@@ -131,6 +174,7 @@ class Pipeline:
                 frame = ds[i]
                 t_load = (time.perf_counter() - t0) * 1000.0
                 result, depth = self.system.process(frame)
+                self.backend.add_frame(result)
                 kfs = self.system.keyframes
                 if result.keyframe_id is not None:
                     writer.keyframe(kfs[result.keyframe_id])
@@ -182,8 +226,12 @@ class Pipeline:
                 sl = slice(self.indices.start, self.indices.start + summary.n_frames)
                 try:
                     metrics["trajectory"] = evaluate(ts, poses, ds.timestamps_s[sl], ds.gt_poses[sl])
+                    if self.backend.n_corrections:
+                        t_tr, P_tr = self.tracked_poses()
+                        metrics["trajectory_before_loops"] = evaluate(t_tr, P_tr, ds.timestamps_s[sl], ds.gt_poses[sl])
                 except SemslamError as e:
                     log.warning("evaluation failed: %s", e)
+            metrics["loops"] = self.backend.summary()
             if self.semantic is not None:
                 self.semantic.write(writer.dir)
                 metrics["semantic"] = self.semantic.summary()

@@ -9,6 +9,7 @@
 - ``keyframes.csv``      keyframe id, frame index, timestamp, pose (tx ty tz qx qy qz qw)
 - ``timings.csv``        per frame: state, matches, inliers, keyframe id, milliseconds per module
 - ``map_points.npz``     xyz (M, 3) float64 world metres, rgb (M, 3) uint8, ref_kf (M,), rewritten periodically
+- ``loops.csv``          every loop proposal and its fate (accepted, or rejected with reason and figures)
 - ``metrics.json``       evaluation against ground truth, at the end
 - ``semslam.log``        the log
 After loop closures the pose files are rewritten with the corrected poses at the end of the run.
@@ -66,6 +67,8 @@ class ResultsWriter:
         self._t_file = open(self.dir / "timings.csv", "w", newline="")
         self._t = csv.writer(self._t_file)
         self._t.writerow(["frame_index", "state", "n_matches", "n_inliers", "keyframe_id", *[f"{c}_ms" for c in TIMING_COLUMNS], "other_ms", "total_ms"])
+        self._loops = None
+        self._loops_file = None
         self._log_handler = logging.FileHandler(self.dir / "semslam.log")
         self._log_handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
         logging.getLogger().addHandler(self._log_handler)
@@ -113,6 +116,17 @@ class ResultsWriter:
         np.savez(tmp, xyz=mp.xyz[alive], rgb=mp.color[alive], ref_kf=mp.ref_kf[alive], point_id=np.nonzero(alive)[0])
         os.replace(tmp, self.dir / "map_points.npz")
 
+    def loop(self, row: dict) -> None:
+        """Append one loop proposal and its fate to ``loops.csv``."""
+        from slam.loop_closing import LOOP_RECORD_FIELDS
+
+        if self._loops is None:
+            self._loops_file = open(self.dir / "loops.csv", "w", newline="")
+            self._loops = csv.DictWriter(self._loops_file, fieldnames=list(LOOP_RECORD_FIELDS), extrasaction="ignore")
+            self._loops.writeheader()
+        self._loops.writerow(row)
+        self._loops_file.flush()
+
     def metrics(self, metrics: dict) -> None:
         tmp = self.dir / "metrics.json.tmp"
         tmp.write_text(json.dumps(metrics, indent=2))
@@ -122,5 +136,7 @@ class ResultsWriter:
         self.poses.close()
         self._kf_file.close()
         self._t_file.close()
+        if self._loops_file is not None:
+            self._loops_file.close()
         logging.getLogger().removeHandler(self._log_handler)
         self._log_handler.close()

@@ -127,7 +127,7 @@ class RerunViewerConfig(BaseModel):
     map_colors: Literal["auto", "class", "rgb"] = "auto"
     """Map point colours: 'class' (AnnotationContext, grey when unlabelled), 'rgb', or 'auto' (class once any point has a label)."""
     frustum_depth_m: float | None = Field(None, gt=0)
-    """Depth of the keyframe frustums and of the camera's image plane; None: 10 % of the first frame's median depth."""
+    """Depth of the keyframe frustums (the camera's image plane: 3 times it); None: 5 % of the first frame's median depth."""
     show_gt_boxes: bool = True
     """Draw the dataset's own 2D annotations (synthetic scene) under ``world/camera/gt_boxes``."""
 
@@ -186,34 +186,35 @@ def _quat_xyzw(R: np.ndarray) -> np.ndarray:
 
 
 def default_blueprint(has_gt: bool = True) -> rrb.Blueprint:
-    """The layout: the 3D map on the left; the camera (image, keypoints, boxes) on the right, with depth and plots under it."""
-    plots = [
-        rrb.TimeSeriesView(origin="plots/tracking", name="inliers / matches"),
+    """The layout: the 3D map and the camera (image, keypoints, boxes) side by side on top; depth and
+    the plots (tracking, running ATE, ms per module, map size, loops) in a strip under them."""
+    plots: list = [rrb.TimeSeriesView(origin="plots/tracking", name="inliers / matches")]
+    if has_gt:
+        plots.append(rrb.TimeSeriesView(origin="plots/error", name="running ATE SE(3) (m)"))
+    plots.append(rrb.Tabs(
         rrb.TimeSeriesView(origin="plots/timing_ms", name="ms per module"),
         rrb.TimeSeriesView(origin="plots/map", name="map size"),
         rrb.TimeSeriesView(origin="plots/loops", name="loops"),
-    ]
-    if has_gt:
-        plots.insert(1, rrb.TimeSeriesView(origin="plots/error", name="running ATE (m)"))
+    ))
     return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(
-                origin="world", name="3D: map, trajectory, keyframes",
-                contents=["+ $origin/**", "- $origin/camera/depth", "- $origin/camera/keypoints", "- $origin/camera/gt_boxes"],
-                background=(20, 20, 26),
-            ),
-            rrb.Vertical(
+        rrb.Vertical(
+            rrb.Horizontal(
+                rrb.Spatial3DView(
+                    origin="world", name="3D: map, trajectory (orange, GT green), keyframes",
+                    contents=["+ $origin/**", "- $origin/camera/depth", "- $origin/camera/keypoints", "- $origin/camera/gt_boxes"],
+                    background=(20, 20, 26),
+                ),
                 rrb.Spatial2DView(
-                    origin="world/camera", name="camera: keypoints, detections",
+                    origin="world/camera", name="camera: keypoints (green tracked), detections",
                     contents=["+ $origin/image", "+ $origin/keypoints", "+ $origin/detections", "+ $origin/gt_boxes"],
                 ),
-                rrb.Horizontal(
-                    rrb.Spatial2DView(origin="world/camera", name="depth (m)", contents=["+ $origin/depth"]),
-                    rrb.Tabs(*plots),
-                ),
-                row_shares=[3, 2],
+                column_shares=[1, 1],
             ),
-            column_shares=[11, 9],
+            rrb.Horizontal(
+                rrb.Spatial2DView(origin="world/camera", name="depth (m)", contents=["+ $origin/depth"]),
+                *plots,
+            ),
+            row_shares=[13, 7],
         ),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
@@ -272,7 +273,11 @@ class RerunViewer:
 
     # ----------------------------------------------------------------- sinks
     def _open(self, has_gt: bool) -> rr.RecordingStream:
-        rec = rr.RecordingStream(APPLICATION_ID, make_default=False)
+        # A file alone needs no latency: batch rows for seconds into few, large chunks (cheaper to
+        # write, and the web viewer loads a recording of thousands of one-row chunks very slowly).
+        live = self.mode != "rrd"
+        batcher = rr.ChunkBatcherConfig(flush_tick=0.2 if live else 5.0, flush_num_bytes=(2 if live else 8) * 2**20)
+        rec = rr.RecordingStream(APPLICATION_ID, make_default=False, batcher_config=batcher)
         if self._name:
             rec.send_recording_name(self._name)
         bp = default_blueprint(has_gt)
@@ -462,7 +467,7 @@ class RerunViewer:
         K[:2, 2] = (K[:2, 2] + 0.5) * s
         self.rec.log("world/camera", rr.Pinhole(
             image_from_camera=K, resolution=[round(cam.width * s), round(cam.height * s)], camera_xyz=rr.ViewCoordinates.RDF,
-            image_plane_distance=depth_m * 1.5, color=_CAMERA_RGB, line_width=rr.Radius.ui_points(1.5)), static=True)
+            image_plane_distance=depth_m * 3.0, color=_CAMERA_RGB, line_width=rr.Radius.ui_points(1.5)), static=True)
 
     def _log_camera(self, T_world_cam: np.ndarray) -> None:
         self.rec.log("world/camera", rr.Transform3D(translation=T_world_cam[:3, 3], mat3x3=T_world_cam[:3, :3]))
@@ -686,7 +691,7 @@ def _auto_frustum_depth(depth_m: np.ndarray | None) -> float:
         return 0.2
     d = np.asarray(depth_m)[::4, ::4]
     d = d[d > 0]
-    return float(np.clip(0.1 * np.median(d), 0.05, 2.0)) if d.size else 0.2
+    return float(np.clip(0.05 * np.median(d), 0.03, 2.0)) if d.size else 0.1
 
 
 def _quote(url: str) -> str:
@@ -836,8 +841,8 @@ def _log_results_folder(viewer: RerunViewer, d: Path) -> None:
                     names = [str(k) for k in range(int(lab.max(initial=-1)) + 1)]
                 ids = viewer.classes.lut(names)[np.clip(lab.astype(np.int64) + 1, 0, len(names))]
 
-    # Frustum size from the map: 10 % of the median distance of points to their keyframe.
-    depth = 0.2
+    # Frustum size from the map: 5 % of the median distance of points to their keyframe.
+    depth = 0.1
     if xyz is not None and len(xyz) and kf_pose:
         with np.load(d / "map_points.npz", allow_pickle=False) as z:
             ref = z["ref_kf"] if "ref_kf" in z else None
@@ -845,7 +850,7 @@ def _log_results_folder(viewer: RerunViewer, d: Path) -> None:
             ok = np.array([int(k) in kf_pose for k in ref])
             if ok.any():
                 centres = np.array([kf_pose[int(k)][:3, 3] for k in ref[ok]])
-                depth = float(np.clip(0.1 * np.median(np.linalg.norm(xyz[ok] - centres, axis=1)), 0.05, 2.0))
+                depth = float(np.clip(0.05 * np.median(np.linalg.norm(xyz[ok] - centres, axis=1)), 0.03, 2.0))
     strips = _frustum_strips(np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]), 640, 480, depth)
 
     if gt is not None and len(gt):
