@@ -195,6 +195,8 @@ class Frontend:
         self._lost_count = 0
         self._ref_tracked: int | None = None
         self._frames_since_kf = 0
+        self.depth_scale = 1.0
+        """Factor on every incoming depth map: a Sim(3) back end sets it when it rescales the map."""
 
     # ----------------------------------------------------------------- per frame
     def track(self, index: int, timestamp_s: float, rgb: np.ndarray, depth_m: np.ndarray | None) -> FrameResult:
@@ -204,6 +206,8 @@ class Frontend:
         """
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
+        if depth_m is not None and self.depth_scale != 1.0:
+            depth_m = depth_m * np.float32(self.depth_scale)
         feats = extract_features(self.extractor, rgb, depth_m, self.camera)
         timings["features"] = _ms(t0)
 
@@ -470,19 +474,24 @@ class Frontend:
         return kf_id
 
     # ----------------------------------------------------------------- back-end seam
-    def apply_correction(self, T_world_kf: dict[int, np.ndarray]) -> None:
+    def apply_correction(self, T_world_kf: dict[int, np.ndarray], scales: dict[int, float] | None = None) -> None:
         """Move keyframes to optimised poses; their map points and the tracking state follow.
 
         T_world_kf: keyframe id -> corrected (4, 4) float64 pose. Each map point moves rigidly with
         its reference keyframe; the last tracked pose moves with the newest keyframe, so tracking
-        continues from the corrected pose without a jump.
+        continues from the corrected pose without a jump. scales: keyframe id -> change of the
+        scale of its coordinates (a Sim(3) back end; default 1): its map points also scale by it
+        about the keyframe's camera, and a change of the newest keyframe's scale also rescales the
+        motion model and all later depth (``depth_scale``), so new points agree with the corrected map.
         """
         if not T_world_kf:
             return
+        scales = scales or {}
         deltas = {}
         for kf_id, T_new in T_world_kf.items():
             kf = self.keyframes[kf_id]
-            deltas[kf_id] = T_new @ inv_se3(kf.T_world_cam)
+            S = np.diag([scales.get(kf_id, 1.0)] * 3 + [1.0])
+            deltas[kf_id] = T_new @ S @ inv_se3(kf.T_world_cam)
             kf.T_world_cam = T_new.copy()
         mp = self.map
         for kf_id, D in deltas.items():
@@ -491,7 +500,12 @@ class Frontend:
                 mp.xyz[sel] = transform(D, mp.xyz[sel])
         last = self.keyframes[-1].id
         if last in deltas and self._T_last is not None:
-            self._T_last = deltas[last] @ self._T_last
+            s = scales.get(last, 1.0)
+            T = deltas[last] @ self._T_last
+            T[:3, :3] /= s
+            self._T_last = T
+            self._velocity[:3, 3] *= s
+            self.depth_scale *= s
 
 
 def _ms(t0: float) -> float:

@@ -27,7 +27,6 @@ Like GTSAM and Ceres, the rotation block is taken as information on the rotation
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,18 +53,23 @@ class PoseGraphConfig(BaseModel):
     mode: GraphMode = "se3"
     """se3: Pose3 variables (metric depth: stereo, sensor); sim3: Similarity3 variables (learned depth, scale drifts)."""
     odom_sigma_rot_rad: float = Field(0.005, gt=0)
-    """Odometry factor: rotation noise per keyframe step, radians (each axis)."""
+    """Odometry factor: rotation noise per keyframe step, radians (each axis), plus the per-metre part.
+    The loop gate trusts these sigmas: they must cover the real drift, systematic parts included."""
     odom_sigma_trans_m: float = Field(0.02, gt=0)
-    """Odometry factor: translation noise per keyframe step, metres (each axis)."""
-    odom_sigma_scale: float = Field(0.01, gt=0)
-    """Odometry factor, sim3 mode: log-scale noise per keyframe step (0.01 is 1 % scale drift)."""
+    """Odometry factor: translation noise per keyframe step, metres (each axis), plus the per-metre part."""
+    odom_trans_fraction: float = Field(0.02, ge=0)
+    """Odometry factor: translation noise added per metre travelled between the keyframes (0.02 = 2 %)."""
+    odom_rot_rad_per_m: float = Field(3e-4, ge=0)
+    """Odometry factor: rotation noise added per metre travelled, radians (3e-4 ~ 0.017 deg/m)."""
+    odom_sigma_scale: float = Field(0.03, gt=0)
+    """Odometry factor, sim3 mode: log-scale noise per keyframe step (0.03 = 3 %; learned depth drifts)."""
     loop_sigma_rot_rad: float = Field(0.01, gt=0)
     """Loop factor: rotation noise, radians (each axis)."""
     loop_sigma_trans_m: float = Field(0.05, gt=0)
     """Loop factor: translation noise, metres (each axis)."""
     loop_sigma_scale: float = Field(0.02, gt=0)
     """Loop factor, sim3 mode: log-scale noise."""
-    prior_sigma: float = Field(1e-6, gt=0)
+    prior_sigma: float = Field(1e-4, gt=0)
     """Prior on the first keyframe (every tangent dimension): it fixes the gauge (and, in sim3, the scale)."""
     robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
     """M-estimator of the loop factors (odometry factors are plain Gaussian)."""
@@ -293,6 +297,8 @@ class PoseGraph:
             self._incremental([self._priors[-1][1]], [(kf_id, T_world_kf)])
             return self.similarity(kf_id)
         prev = int(self._ids[-1] if prev_id is None else prev_id)
+        if prev not in self._id_set:
+            raise PoseGraphError(f"keyframe {kf_id}: previous keyframe {prev} is not in the graph")
         S_world_prev = self.similarity(prev)
         if T_prev_kf is None:
             T_prev_kf = inv_sim(S_world_prev) @ T_world_kf
@@ -301,7 +307,7 @@ class PoseGraph:
             T_prev_kf = rigid(T_prev_kf)
         init = S_world_prev @ T_prev_kf
         if sigmas is None and information is None:
-            sigmas = self._odom_sigmas()
+            sigmas = self._odom_sigmas(float(np.linalg.norm(T_prev_kf[:3, 3])))
         edge = self._add_edge(prev, kf_id, T_prev_kf, sqrt_information(information, sigmas), "odometry")
         self._append_id(kf_id)
         self._incremental([edge.factor], [(kf_id, init)])
@@ -335,11 +341,14 @@ class PoseGraph:
         """Full re-solve from the current estimate: gate the new loops, Levenberg-Marquardt, prune.
 
         1. Loops added since the last solve that disagree with the estimate (chi-square above
-           the threshold, as after a long drift) are gated one by one: a nearly least-squares
-           solve (kernels ``graduated_widths[0]`` times wider) with the loop, and the loop stays
-           only if it raises the graph's chi-square by less than the threshold (the innovation
-           test of the loop against the graph's own prediction; it needs odometry sigmas that
-           cover the real drift). A loop that fails is pruned and the estimate reverts.
+           the threshold, as after a long drift) are gated: a nearly least-squares solve
+           (kernels ``graduated_widths[0]`` times wider) with them, kept if they raise the
+           graph's chi-square by less than the threshold for their degrees of freedom (the
+           innovation test of the loops against the graph's own prediction; it needs odometry
+           sigmas that cover the real drift). The new loops are tried together first; when that
+           fails, the loop with the largest residual is set aside, and so on, and the loops set
+           aside are then tried one at a time. A loop that fails alone is pruned and the
+           estimate reverts.
         2. Levenberg-Marquardt with the loop kernels narrowing through ``graduated_widths`` to the
            configured width (a graduated non-convexity in the spirit of GNC), so a loop that
            pulled the trajectory in is not dismissed by the kernel on the way.
@@ -366,24 +375,47 @@ class PoseGraph:
             pruned.append(e.index)
             log.info("pose graph: pruned loop %d-%d (%s)", e.i, e.j, reason)
 
-        # 1. Innovation gate of the new loops that the estimate does not already satisfy.
-        for e in new:
+        # 1. Innovation gate of the new loops that the estimate does not already satisfy: all of
+        # them together first (one trial solve when they agree), then one by one the loops
+        # that spoiled the joint test.
+        far = [e for e in new if self._loop_chi2(e, values) > thr]
+        for e in far:
             e.active = False
-        far = False
-        for e in new:
-            e.active = True
-            if self._loop_chi2(e, values) <= thr:
-                continue
-            far = True
+        pending, suspects = list(far), []
+        while pending:
             base = 2.0 * self._graph(wide).error(values)
+            for e in pending:
+                e.active = True
             trial, it = self._lm(self._graph(wide), values, cfg.gate_max_iterations)
             iters += it
             delta = 2.0 * self._graph(wide).error(trial) - base
-            e.chi2 = self._loop_chi2(e, trial)
-            if cfg.prune_loops and delta > thr:
+            chi = {e.index: self._loop_chi2(e, trial) for e in pending}
+            worst = max(pending, key=lambda e: chi[e.index])
+            joint_thr = float(_chi2.ppf(cfg.loop_chi2_quantile, cfg.dof * len(pending)))
+            if not cfg.prune_loops or (delta <= joint_thr and (len(pending) == 1 or chi[worst.index] <= thr)):
+                values = trial
+                break
+            for e in pending:
+                e.active = False
+            if len(pending) == 1:
+                worst.chi2 = self._loop_chi2(worst, values)
+                prune(worst, f"raises the graph chi2 by {delta:.1f} > {thr:.1f}")
+                break
+            pending.remove(worst)
+            suspects.append(worst)
+        for e in suspects:
+            base = 2.0 * self._graph(wide).error(values)
+            e.active = True
+            trial, it = self._lm(self._graph(wide), values, cfg.gate_max_iterations)
+            iters += it
+            delta = 2.0 * self._graph(wide).error(trial) - base
+            if delta > thr:
+                e.active = False
+                e.chi2 = self._loop_chi2(e, values)
                 prune(e, f"raises the graph chi2 by {delta:.1f} > {thr:.1f}")
             else:
                 values = trial
+        far = bool(far)
 
         # 2. Graduated solve, 3. chi-square pruning.
         widths = (list(cfg.graduated_widths) if far else []) + [1.0]
@@ -496,9 +528,9 @@ class PoseGraph:
         self._ids.append(kf_id)
         self._id_set.add(kf_id)
 
-    def _odom_sigmas(self) -> list[float]:
+    def _odom_sigmas(self, dist_m: float) -> list[float]:
         c = self.cfg
-        s = [c.odom_sigma_rot_rad] * 3 + [c.odom_sigma_trans_m] * 3
+        s = [c.odom_sigma_rot_rad + c.odom_rot_rad_per_m * dist_m] * 3 + [c.odom_sigma_trans_m + c.odom_trans_fraction * dist_m] * 3
         return s + [c.odom_sigma_scale] if self.mode == "sim3" else s
 
     def _loop_sigmas(self) -> list[float]:
@@ -586,7 +618,10 @@ class PoseGraph:
             p = gtsam.ISAM2Params()
             p.setRelinearizeThreshold(self.cfg.isam_relinearize_threshold)
             self._isam = gtsam.ISAM2(p)
-            self._isam.update(self._graph(), self._values)
+            try:
+                self._isam.update(self._graph(), self._values)
+            except RuntimeError as e:
+                raise PoseGraphError(f"ISAM2 update failed (ill-conditioned graph? check the sigmas): {e}") from e
             self._isam_in_sync = True
             self._estimate_stale = True
             return
@@ -596,7 +631,10 @@ class PoseGraph:
         v = gtsam.Values()
         for k, T in new_values:
             v.insert(k, to_gtsam(T, self.mode))
-        self._isam.update(g, v)
+        try:
+            self._isam.update(g, v)
+        except RuntimeError as e:
+            raise PoseGraphError(f"ISAM2 update failed (ill-conditioned graph? check the sigmas): {e}") from e
         self._estimate_stale = True
 
     def _refresh_estimate(self) -> None:

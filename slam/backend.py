@@ -1,0 +1,166 @@
+"""The back end: keyframes into the pose graph, verified loops into the graph, corrections back to the frontend.
+
+Wiring (``app`` does this)::
+
+    backend = Backend(BackendConfig(), system.frontend, encoder, on_record=results.append_loop)
+    system.add_keyframe_listener(backend.on_keyframe)
+    for frame in dataset:
+        result, depth = system.process(frame)
+        backend.add_frame(result)              # for the corrected per-frame trajectory
+    indices, poses = backend.trajectory()
+
+Each keyframe enters the graph with an odometry factor from the previous one: the relative pose
+the frontend tracked, measured against the previous keyframe as the frontend holds it now (after
+any correction). ``LoopCloser`` proposes and verifies loops; a verified loop goes into the graph
+(LM re-solve with pruning); if the graph keeps it, every keyframe takes its optimised pose through
+``Frontend.apply_correction`` and its map points move with it. In Sim(3) mode a keyframe's scale
+change also rescales its points about the keyframe, and the frontend's ``depth_scale`` follows
+the newest keyframe's, so tracking continues in the corrected scale.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Callable
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from slam.frontend import FrameResult, Frontend, Keyframe
+from slam.loop_closing import LoopCandidate, LoopCloser, LoopClosingConfig, PlaceEncoder, loop_summary
+from slam.pose_graph import PoseGraph, PoseGraphConfig, inv_sim, rigid
+from slam.types import Frame
+
+log = logging.getLogger(__name__)
+
+
+class BackendConfig(BaseModel):
+    """Pose graph and loop closing."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    pose_graph: PoseGraphConfig = PoseGraphConfig()
+    """The keyframe graph (mode se3 for metric depth, sim3 for learned depth)."""
+    loop_closing: LoopClosingConfig = LoopClosingConfig()
+    """Proposals and their verification."""
+
+
+class Backend:
+    """Owns the pose graph and the loop closer; a keyframe listener of ``SlamSystem`` (module docstring).
+
+    Args:
+        cfg: settings. frontend: the tracker whose keyframes and map are corrected.
+        encoder: place encoder for loop proposals; None keeps the graph (odometry) without loops.
+        on_record: called with each finished loop record (``slam.loop_closing.LOOP_RECORD_FIELDS``).
+    """
+
+    def __init__(self, cfg: BackendConfig, frontend: Frontend, encoder: PlaceEncoder | None = None,
+                 on_record: Callable[[dict], None] | None = None):
+        self.cfg, self.frontend = cfg, frontend
+        self.graph = PoseGraph(cfg.pose_graph)
+        self.mode = cfg.pose_graph.mode
+        self.loop_closer = LoopCloser(cfg.loop_closing, frontend.camera, encoder, self.mode, on_record)
+        self.n_corrections = 0
+        # S_world_kf as the frontend holds each keyframe: its pose and the scale applied to its points.
+        self._held: dict[int, np.ndarray] = {}
+        self._tracked: dict[int, np.ndarray] = {}
+        self._frames: list[tuple[int, int, np.ndarray]] = []
+        self._last_kf: int | None = None
+
+    @property
+    def loop_records(self) -> list[dict]:
+        return self.loop_closer.loop_records
+
+    # ------------------------------------------------------------- events
+    def on_keyframe(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray) -> None:
+        """Keyframe listener: odometry factor, then loop proposals for this keyframe.
+
+        depth_m: (H, W) float32 metres as the depth source gave it (the frontend's ``depth_scale``
+        is applied here for the ICP clouds).
+        """
+        T = kf.T_world_cam
+        self._tracked[kf.id] = T.copy()
+        if self._last_kf is None:
+            self.graph.add_keyframe(kf.id, T)
+        else:
+            prev = self._last_kf
+            self.graph.add_keyframe(kf.id, T, T_prev_kf=inv_sim(self._held[prev]) @ T, prev_id=prev)
+        self._held[kf.id] = T.copy()
+        self._last_kf = kf.id
+        depth = None
+        if self.cfg.loop_closing.icp_refine and depth_m is not None:
+            depth = depth_m * np.float32(self.frontend.depth_scale)
+        for cand in self.loop_closer.process(kf, frame.rgb, self.frontend.keyframes, depth):
+            self.close_loop(cand)
+
+    def close_loop(self, cand: LoopCandidate) -> bool:
+        """Add a verified loop to the graph, re-solve, and correct the frontend if the graph keeps it."""
+        row = cand.row
+        q_before = self._held[cand.query_kf].copy()
+        edge = self.graph.add_loop(cand.match_kf, cand.query_kf, cand.S_match_query)
+        row["chi2"] = edge.chi2
+        if edge.active:
+            self._apply_correction()
+            row["status"], row["reason"] = "accepted", "accepted"
+            moved = float(np.linalg.norm(self._held[cand.query_kf][:3, 3] - q_before[:3, 3]))
+            row["detail"] = f"{row['detail']}; query keyframe moved {moved:.3f} m"
+            self.loop_closer.mark_accepted(cand.query_kf)
+            log.info("loop closed: keyframe %d -> %d (%d inliers, moved %.3f m)", cand.query_kf, cand.match_kf,
+                     row["n_inliers"], moved)
+        else:
+            row["status"], row["reason"], row["detail"] = "rejected", "pruned_by_graph", edge.pruned_reason or ""
+        self.loop_closer.record(row)
+        return edge.active
+
+    def add_frame(self, result: FrameResult) -> None:
+        """Remember a tracked frame relative to the newest keyframe, for ``trajectory``."""
+        kfs = self.frontend.keyframes
+        if not kfs:
+            return
+        if result.keyframe_id is not None:
+            self._frames.append((result.index, result.keyframe_id, np.eye(4)))
+            return
+        k = kfs[-1].id
+        held = self._held.get(k, kfs[-1].T_world_cam)
+        self._frames.append((result.index, k, inv_sim(held) @ result.T_world_cam))
+
+    # ------------------------------------------------------------- results
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every frame given to ``add_frame`` with the corrections so far: (indices (N,) int64, T_world_cam (N, 4, 4) float64)."""
+        idx = np.array([f[0] for f in self._frames], np.int64)
+        poses = np.array([rigid(self._held[k] @ rel) for _, k, rel in self._frames]).reshape(-1, 4, 4)
+        return idx, poses
+
+    def keyframe_poses(self, tracked: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(frame indices (K,), T_world_kf (K, 4, 4)) of the keyframes, as corrected, or as first tracked."""
+        kfs = self.frontend.keyframes
+        src = self._tracked if tracked else {kf.id: kf.T_world_cam for kf in kfs}
+        return (np.array([kf.frame_index for kf in kfs], np.int64),
+                np.array([src[kf.id] for kf in kfs]).reshape(-1, 4, 4))
+
+    def summary(self) -> dict:
+        """Loop counts (proposed / accepted / rejected by reason), graph size and corrections, for ``metrics.json``."""
+        res = self.graph.last_result
+        return {
+            **loop_summary(self.loop_records),
+            "keyframes_in_graph": len(self.graph),
+            "loop_factors_active": len(self.graph.active_loops),
+            "loop_factors_pruned": len(self.graph.loops) - len(self.graph.active_loops),
+            "corrections": self.n_corrections,
+            "last_solve_ms": None if res is None else res.time_ms,
+        }
+
+    # ------------------------------------------------------------- internals
+    def _apply_correction(self) -> None:
+        S = self.graph.similarities()
+        poses, scales = {}, {}
+        for k, S_k in S.items():
+            if k not in self._held:
+                continue
+            s_new = float(np.cbrt(np.linalg.det(S_k[:3, :3])))
+            s_old = float(np.cbrt(np.linalg.det(self._held[k][:3, :3])))
+            poses[k] = rigid(S_k)
+            scales[k] = s_new / s_old
+        self.frontend.apply_correction(poses, scales if self.mode == "sim3" else None)
+        self._held = {k: S[k].copy() for k in self._held}
+        self.n_corrections += 1
