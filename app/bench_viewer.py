@@ -29,9 +29,12 @@ def _one_run(cfg, dataset, viewer) -> tuple[float, float, object]:
     return time.perf_counter() - t0, time.process_time() - c0, summary
 
 
-def bench_viewer(n_frames: int = 150, width: int = 640, height: int = 480, repeats: int = 1, out_dir: str | Path | None = None) -> dict:
+def bench_viewer(n_frames: int = 150, width: int = 640, height: int = 480, repeats: int = 1, lean: bool = False,
+                 out_dir: str | Path | None = None) -> dict:
     """Wall and CPU time of the synthetic loop with ``--rrd`` against ``--no-viz``.
 
+    The pipeline is the demo's (default detector and loop closing) or, with ``lean``, tracking
+    alone (no detector, no loop encoder): the viewer's worst case, as the rest costs less.
     Runs ``2 * repeats`` times per viewer; ratios use the medians. Returns the figures as a dict
     (seconds, ratios, the recording's size in MB, frames, keyframes) and prints a table.
     """
@@ -39,7 +42,8 @@ def bench_viewer(n_frames: int = 150, width: int = 640, height: int = 480, repea
 
     tmp = Path(out_dir or tempfile.mkdtemp(prefix="semslam_bench_viewer_"))
     cfg = load_config(None, {"dataset": {"loader": "synthetic", "options": {"n_frames": n_frames, "width": width, "height": height}},
-                             "slam": {"depth": {"source": "sensor"}}, "output": {"out_dir": str(tmp / "results")}})
+                             "slam": {"depth": {"source": "sensor"}}, "output": {"out_dir": str(tmp / "results")},
+                             **({"detector": {"name": "none"}, "loops": {"encoder": "none"}} if lean else {})})
     d = cfg.dataset
     dataset = build_dataset(d.loader, d.path, d.sequence, **d.options)
     dataset[0]  # texture atlas (about 1 s) before any timed run
@@ -57,13 +61,14 @@ def bench_viewer(n_frames: int = 150, width: int = 640, height: int = 480, repea
     med = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in times.items()}
     out = {
         "n_frames": summary.n_frames, "n_keyframes": summary.n_keyframes, "n_map_points": summary.n_map_points,
-        "image_size": f"{width}x{height}", "runs_per_viewer": len(times["rrd"]),
+        "image_size": f"{width}x{height}", "runs_per_viewer": len(times["rrd"]), "pipeline": "lean (tracking only)" if lean else "demo",
         "wall_s_null": med["null"][0], "wall_s_rrd": med["rrd"][0], "wall_ratio": med["rrd"][0] / med["null"][0],
         "cpu_s_null": med["null"][1], "cpu_s_rrd": med["rrd"][1], "cpu_ratio": med["rrd"][1] / med["null"][1],
         "rrd_mb": rrd_path.stat().st_size / 1e6, "rrd_path": str(rrd_path),
         "all_wall_s": {k: [round(w, 3) for w, _ in v] for k, v in times.items()},
     }
-    t = Table(title=f"viewer overhead: synthetic loop, {out['n_frames']} frames {out['image_size']}, {out['n_keyframes']} keyframes", show_header=True)
+    t = Table(title=f"viewer overhead: synthetic loop, {out['pipeline']} pipeline, {out['n_frames']} frames {out['image_size']}, "
+                    f"{out['n_keyframes']} keyframes", show_header=True)
     for col in ("", "--no-viz", "--rrd", "ratio"):
         t.add_column(col)
     t.add_row("wall s (median)", f"{out['wall_s_null']:.2f}", f"{out['wall_s_rrd']:.2f}", f"{out['wall_ratio']:.3f}")
@@ -77,4 +82,5 @@ def bench_viewer(n_frames: int = 150, width: int = 640, height: int = 480, repea
 if __name__ == "__main__":
     import sys
 
-    bench_viewer(*(int(a) for a in sys.argv[1:]))
+    args = [a for a in sys.argv[1:] if a != "--lean"]
+    bench_viewer(*(int(a) for a in args), lean="--lean" in sys.argv)

@@ -321,15 +321,29 @@ def eval_loops_cmd(
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A trained MetricNet checkpoint."),
     min_gap: int = typer.Option(10, "--min-gap", help="Only pairs i - j > this count."),
     out_dir: Path = typer.Option(Path("results/eval-loops"), "--out-dir", "-o"),
+    bow: bool = typer.Option(True, "--bow/--no-bow", help="Also score the ORB bag-of-words peer (orb_bow)."),
+    bow_vocabulary: Optional[Path] = typer.Option(None, "--bow-vocabulary", help="ORB vocabulary .npz (default: trained on other images, cached)."),
 ) -> None:
-    """Loop detection PR curve, AP and max recall at 100 % precision for every MetricNet variant."""
+    """Loop detection PR curve, AP and max recall at 100 % precision for every MetricNet variant and the ORB BoW peer."""
     import json
 
-    from nets.eval_loops import eval_loops
+    from nets.eval_loops import ALL_VARIANTS, BOW_VARIANT, eval_loops
 
-    rep = eval_loops(dataset_dir, backbone=backbone, layer=layer, out_dir=out_dir, min_gap=min_gap,
-                     checkpoint=str(checkpoint) if checkpoint else None)
+    variants = (*ALL_VARIANTS, BOW_VARIANT) if bow else ALL_VARIANTS
+    rep = eval_loops(dataset_dir, variants, backbone=backbone, layer=layer, out_dir=out_dir, min_gap=min_gap,
+                     checkpoint=str(checkpoint) if checkpoint else None, bow_vocabulary=bow_vocabulary)
     typer.echo(json.dumps(rep, indent=1, default=str)[:4000])
+
+
+@bench_app.command("backend")
+def bench_backend_cmd(
+    n_keyframes: int = typer.Option(5000, "--keyframes"),
+    n_loops: int = typer.Option(100, "--loops"),
+) -> None:
+    """Pose-graph update with many keyframes and loops; geometric verification of one candidate."""
+    from app.bench_backend import bench_backend
+
+    bench_backend(n_keyframes=n_keyframes, n_loops=n_loops)
 
 
 @bench_app.command("metricnet")

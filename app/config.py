@@ -83,6 +83,9 @@ class RunConfig(BaseModel):
     """Label fusion and object instances."""
     loops: LoopsConfig = LoopsConfig()
     """Loop proposals."""
+    torch_threads: int = Field(1, ge=1)
+    """CPU threads for the networks (they run beside the tracker; more threads than cores, or
+    sharing cores with other work, makes torch much slower)."""
     backend: BackendConfig = BackendConfig()
     """Pose graph and loop verification."""
 

@@ -8,6 +8,7 @@ Ctrl-C still leaves a readable results folder (poses, keyframes, timings, map so
 from __future__ import annotations
 
 import logging
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -127,6 +128,8 @@ class Pipeline:
         self._writer: ResultsWriter | None = None
         self.backend = Backend(bcfg, self.system.frontend, build_place_encoder(cfg), on_record=self._on_loop)
         self.system.add_keyframe_listener(self.backend.on_keyframe)
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(cfg.torch_threads)
         self.viewer = viewer or NullViewer()
         self.trajectory: list[tuple[int, float, np.ndarray, int, np.ndarray]] = []
         """Per frame: (index, timestamp_s, T_world_cam as tracked, reference keyframe id, T_kf_cam)."""

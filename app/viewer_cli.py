@@ -56,8 +56,9 @@ def bench_viewer_command(
     width: int = typer.Option(640, "--width"),
     height: int = typer.Option(480, "--height"),
     repeats: int = typer.Option(1, "--repeats", help="Interleaved run pairs per viewer (null, rrd, rrd, null, ...)."),
+    lean: bool = typer.Option(False, "--lean", help="Tracking only (no detector, no loop encoder): the viewer's worst case."),
 ) -> None:
     """Wall time of the synthetic loop with --rrd against --no-viz (target ratio at most 1.2)."""
     from app.bench_viewer import bench_viewer
 
-    bench_viewer(n_frames, width, height, repeats)
+    bench_viewer(n_frames, width, height, repeats, lean)

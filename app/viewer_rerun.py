@@ -102,6 +102,9 @@ _PALETTE = np.array([
 ], np.uint8)
 
 
+_NO_CLASS = ("background", "unlabelled", "")
+
+
 class ViewerError(SemslamError):
     """The viewer cannot start (no display, no viewer to connect to, unreadable results folder)."""
 
@@ -152,8 +155,9 @@ class _ClassTable:
         return _UNLABELLED_RGB if k == 0 else tuple(int(c) for c in _PALETTE[(k - 1) % len(_PALETTE)])
 
     def lut(self, source_names: list[str]) -> np.ndarray:
-        """(len(source_names) + 1,) uint16: a foreign class id + 1 (-1 = none -> 0) to ours."""
-        return np.array([0] + [self.id(str(n)) for n in source_names], np.uint16)
+        """(len(source_names) + 1,) uint16: a foreign class index + 1 (-1 = none) to ours; 'background'
+        and 'unlabelled' map to 0."""
+        return np.array([0] + [0 if str(n) in _NO_CLASS else self.id(str(n)) for n in source_names], np.uint16)
 
     def context(self) -> rr.AnnotationContext:
         return rr.AnnotationContext([rr.AnnotationInfo(id=k, label=n, color=self.color(k)) for k, n in enumerate(self.names)])
@@ -368,6 +372,8 @@ class RerunViewer:
                 self._log_keyframes(kfs, self._changed_keyframes(kfs))
                 self.log_trajectory("world/trajectory/estimated", self._poses[:self._n_poses, :3, 3], _TRAJ_RGB)
                 self._log_map(state)
+                self._log_objects(state)
+                self._log_loops(kfs, state, force=True)
             rec.flush(timeout_sec=60.0)
         finally:
             if self.mode in ("rrd", "spawn", "connect"):
@@ -399,54 +405,55 @@ class RerunViewer:
         return out
 
     def _detections(self, state, keyframe_id: int) -> tuple[np.ndarray, list[str], np.ndarray | None] | None:
-        """The detector's boxes on a keyframe: boxes_xyxy (K, 4) pixels, class names (K,), scores (K,) or None."""
+        """The detector's boxes on a keyframe: boxes_xyxy (K, 4) pixels, class names (K,), scores (K,) or None.
+
+        Reads ``state.semantic.detections_by_kf[keyframe_id]``: ``boxes_xyxy``, ``class_ids`` into
+        its own ``class_names`` (or ``labels`` as names), ``scores``.
+        """
         sem = getattr(state, "semantic", None)
-        dets = _field(sem, "detections", "keyframe_detections")
+        dets = _field(sem, "detections_by_kf", "detections")
         if dets is None:
             return None
         d = dets.get(keyframe_id) if isinstance(dets, dict) else (dets[keyframe_id] if keyframe_id < len(dets) else None)
         if d is None:
             return None
         boxes = np.asarray(_field(d, "boxes_xyxy", "boxes", default=np.zeros((0, 4))), np.float32).reshape(-1, 4)
-        names = self._class_names(sem, _field(d, "labels", "class_names", "class_ids", default=[]))
+        labels = _field(d, "labels")
+        if labels is None:
+            ids = np.asarray(_field(d, "class_ids", default=[]), np.int64).reshape(-1)
+            space = list(_field(d, "class_names", default=None) or _field(sem, "label_names", "class_names", default=None) or [])
+            labels = [space[k] if 0 <= k < len(space) else str(k) for k in ids]
         scores = _field(d, "scores")
-        return boxes, names, None if scores is None else np.asarray(scores, np.float32).reshape(-1)
+        return boxes, [str(n) for n in labels], None if scores is None else np.asarray(scores, np.float32).reshape(-1)
 
     def _point_labels(self, state, n_points: int) -> np.ndarray | None:
-        """Our class id (M,) uint16 per map point row (0 unlabelled), or None when the run has no labels."""
+        """Our class id (M,) uint16 per map point row (0 unlabelled), or None when the run has no labels.
+
+        Reads ``state.semantic.point_labels`` ((M,) int indices into ``label_names``, whose
+        'background' entry means unlabelled; -1 also means unlabelled).
+        """
         sem = getattr(state, "semantic", None)
-        labels = _field(sem, "point_labels", "labels")
+        labels = _field(sem, "point_labels")
         if callable(labels):
             labels = labels()
         if labels is None:
             return None
-        labels = np.asarray(labels).reshape(-1)
-        if labels.dtype.kind in "iu":
-            names = list(_field(sem, "class_names", default=None) or [str(k) for k in range(int(labels.max(initial=-1)) + 1)])
-            ids = self.classes.lut(names)[np.clip(labels.astype(np.int64) + 1, 0, len(names))]
-        else:
-            ids = np.array([0 if (n is None or n == "") else self.classes.id(str(n)) for n in labels], np.uint16)
+        labels = np.asarray(labels, np.int64).reshape(-1)
+        names = _field(sem, "label_names", "class_names", default=None)
+        names = list(names) if names is not None else [str(k) for k in range(int(labels.max(initial=-1)) + 1)]
+        ids = self.classes.lut(names)[np.clip(labels + 1, 0, len(names))]
         out = np.zeros(n_points, np.uint16)
         out[:min(n_points, len(ids))] = ids[:n_points]
         return out
 
     def _objects(self, state) -> list[dict]:
-        """Object instances: class_name, center (3,), size (3,) metres, R (3, 3), world frame."""
+        """Object instances (``state.semantic.objects``: class_name, center_world (3,), size_m (3,)
+        metres, R_world_obj (3, 3), instance_id, score), world frame."""
         sem = getattr(state, "semantic", None)
         objs = _field(sem, "objects", "instances", default=None)
         if callable(objs):
             objs = objs()
         return [_object_dict(o) for o in (objs or [])]
-
-    def _class_names(self, sem, labels: Iterable) -> list[str]:
-        names = list(_field(sem, "class_names", default=None) or [])
-        out = []
-        for v in labels:
-            if isinstance(v, (int, np.integer)):
-                out.append(names[int(v)] if 0 <= int(v) < len(names) else str(int(v)))
-            else:
-                out.append(str(v))
-        return out
 
     # ----------------------------------------------------------------- per-frame pieces
     def _set_time(self, index: int, timestamp_s: float) -> None:
@@ -669,7 +676,7 @@ class RerunViewer:
 
 
 def _object_dict(o: Any) -> dict:
-    name = str(_field(o, "class_name", "label", "name", default="object"))
+    name = str(_field(o, "class_name", "class", "label", "name", default="object"))
     center = np.asarray(_field(o, "center_world", "center", "centre", default=np.zeros(3)), np.float64).reshape(3)
     size = np.asarray(_field(o, "size_m", "size", "extent", default=np.zeros(3)), np.float64).reshape(3)
     R = _field(o, "R_world_obj", "R", "rotation", default=None)
@@ -767,8 +774,9 @@ def view_results(result_dir: str | Path, serve: bool = False, rrd_out: str | Pat
     """Re-open a finished run: its ``recording.rrd`` when it has one, else a recording rebuilt from its files.
 
     Rebuilt from poses_tum.txt (every frame), gt_tum.txt, keyframes.csv, map_points.npz (xyz, rgb,
-    optional ``class_id``/``label`` with ``class_names``), timings.csv, loops.csv (query_kf,
-    match_kf, status) and objects.json when present; images are not part of a results folder.
+    point_id), semantic_points.npz (point_id, label, label_names), camera.json, timings.csv,
+    loops.csv (query_kf, match_kf, status) and objects.json, those present; images are not part
+    of a results folder.
     ``rrd_out``: write the recording there and return its path (nothing is shown). ``serve``: host
     it for the web viewer on 127.0.0.1 and return the web address (blocks until Ctrl-C when
     ``wait``). Otherwise a native viewer opens (needs a display).
@@ -817,7 +825,6 @@ def _log_results_folder(viewer: RerunViewer, d: Path) -> None:
     t_est, poses = read_tum(d / "poses_tum.txt")
     gt = read_tum(d / "gt_tum.txt")[1] if (d / "gt_tum.txt").is_file() else None
     rec = viewer._open(gt is not None)
-    viewer.cfg = viewer.cfg.model_copy(update={"map_colors": "auto"})
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Y_DOWN, static=True)
     viewer._log_classes()
 
@@ -833,25 +840,34 @@ def _log_results_folder(viewer: RerunViewer, d: Path) -> None:
     if (d / "map_points.npz").is_file():
         with np.load(d / "map_points.npz", allow_pickle=False) as z:
             xyz, rgb = z["xyz"], z["rgb"] if "rgb" in z else None
-            lab_key = next((k for k in ("class_id", "label", "labels") if k in z), None)
-            if lab_key is not None:
-                names = [str(n) for n in z["class_names"]] if "class_names" in z else None
-                lab = z[lab_key]
-                if names is None:
-                    names = [str(k) for k in range(int(lab.max(initial=-1)) + 1)]
-                ids = viewer.classes.lut(names)[np.clip(lab.astype(np.int64) + 1, 0, len(names))]
+            point_id = z["point_id"] if "point_id" in z else None
+        # Labels: semantic_points.npz (point_id, label into label_names; 0 = background).
+        if point_id is not None and (d / "semantic_points.npz").is_file():
+            with np.load(d / "semantic_points.npz", allow_pickle=False) as z:
+                pid, lab, names = z["point_id"], z["label"].astype(np.int64), [str(n) for n in z["label_names"]]
+            lut = viewer.classes.lut(names)
+            order = np.argsort(point_id)
+            pos = np.clip(np.searchsorted(point_id, pid, sorter=order), 0, len(point_id) - 1)
+            hit = point_id[order[pos]] == pid
+            ids = np.zeros(len(xyz), np.uint16)
+            ids[order[pos[hit]]] = lut[np.clip(lab[hit] + 1, 0, len(names))]
 
     # Frustum size from the map: 5 % of the median distance of points to their keyframe.
     depth = 0.1
     if xyz is not None and len(xyz) and kf_pose:
         with np.load(d / "map_points.npz", allow_pickle=False) as z:
-            ref = z["ref_kf"] if "ref_kf" in z else None
+            ref = z["ref_kf"].astype(np.int64) if "ref_kf" in z else None
         if ref is not None:
-            ok = np.array([int(k) in kf_pose for k in ref])
-            if ok.any():
-                centres = np.array([kf_pose[int(k)][:3, 3] for k in ref[ok]])
-                depth = float(np.clip(0.05 * np.median(np.linalg.norm(xyz[ok] - centres, axis=1)), 0.03, 2.0))
-    strips = _frustum_strips(np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]), 640, 480, depth)
+            centre = np.full((max(max(kf_pose), int(ref.max(initial=0))) + 1, 3), np.nan)
+            for k, T in kf_pose.items():
+                centre[k] = T[:3, 3]
+            dist = np.linalg.norm(xyz - centre[np.clip(ref, 0, None)], axis=1)
+            dist = dist[(ref >= 0) & np.isfinite(dist)]
+            if dist.size:
+                depth = float(np.clip(0.05 * np.median(dist), 0.03, 2.0))
+    cam = json.loads((d / "camera.json").read_text()) if (d / "camera.json").is_file() else {}
+    K = np.asarray(cam.get("K", [[500.0, 0, 319.5], [0, 500.0, 239.5], [0, 0, 1]]), np.float64)
+    strips = _frustum_strips(K, int(cam.get("width", 640)), int(cam.get("height", 480)), depth)
 
     if gt is not None and len(gt):
         viewer.log_trajectory("world/trajectory/gt", (np.linalg.inv(gt[0]) @ gt)[:, :3, 3], _GT_RGB, static=True)
