@@ -53,9 +53,12 @@ class LoopsConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    encoder: Literal["auto", "gem", "metricnet", "none"] = "auto"
+    encoder: Literal["auto", "gem", "metricnet", "orb_bow", "none"] = "auto"
     """auto: GeM over ImageNet MobileNetV2 features when those weights are found, else no loop closing;
-    gem; metricnet (seed 001; ``checkpoint`` for trained weights); none: pose graph without loops."""
+    gem; metricnet (seed 001; ``checkpoint`` for trained weights); orb_bow: ORB bag of words, DBoW2
+    L1 score (``slam.bow``; ``vocabulary``); none: pose graph without loops."""
+    vocabulary: str | None = None
+    """ORB vocabulary .npz for orb_bow (default: trained on ../shared images, cached in ~/.cache/semslam)."""
     weights: str | None = None
     """MobileNetV2 feature weights for gem/metricnet (default: ../shared/weights/imagenet_mobilenet_v2)."""
     checkpoint: str | None = None

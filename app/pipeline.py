@@ -100,6 +100,10 @@ def build_place_encoder(cfg: RunConfig):
 
             raise ConfigError(f"{path}: MobileNetV2 weights for the GeM place encoder not found")
         return GemPlaceEncoder(path)
+    if lc.encoder == "orb_bow":
+        from slam.bow import OrbBowPlaceEncoder, OrbVocabulary
+
+        return OrbBowPlaceEncoder(OrbVocabulary.load(lc.vocabulary) if lc.vocabulary else None)
     from nets.place_db import MetricNetEncoderConfig, build_metricnet_encoder
 
     return build_metricnet_encoder(MetricNetEncoderConfig(weights=lc.weights, checkpoint=lc.checkpoint))

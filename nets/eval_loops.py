@@ -29,6 +29,8 @@ from slam.errors import DatasetError
 logger = logging.getLogger(__name__)
 
 ALL_VARIANTS = ("metricnet", "metricnet_3x3", "omega", "alpha", "pairwise", "cosine", "euclidean", "ave_simi")
+BOW_VARIANT = "orb_bow"
+"""The classical peer (``slam.bow``: ORB bag of words, TF-IDF, DBoW2 L1 score) in the same harness."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -133,6 +135,7 @@ def eval_loops(
     fp16: bool = False,
     pca_dim: int | None = None,
     pca_fit_rgbs: Sequence[np.ndarray] | None = None,
+    bow_vocabulary: str | Path | None = None,
 ) -> dict:
     """Evaluate MetricNet variants on a loop dataset; optionally write CSV, PNG and JSON to out_dir.
 
@@ -145,6 +148,8 @@ def eval_loops(
         fp16: float16 database storage.
         pca_dim, pca_fit_rgbs: project every descriptor on a ``pca_dim`` basis fitted, per variant,
             on the descriptors of these other images (H, W, 3) uint8 (at most their count x P dims).
+        bow_vocabulary: .npz vocabulary for the ``orb_bow`` variant (None = ``slam.bow``'s default,
+            trained on other images of ../shared and cached in ~/.cache/semslam).
 
     Returns {"trunk": label, "n_candidates", "n_positives", "variants": {name: {"ap",
     "max_recall_at_p100", "pr": {threshold, precision, recall} lists}}, "seconds"}.
@@ -156,6 +161,14 @@ def eval_loops(
     if gt[~mask].any():
         logger.warning("%d ground-truth loops are closer than min_gap=%d and are not counted", int(gt[~mask].sum()), min_gap)
 
+    results: dict[str, dict] = {}
+    bow_info = None
+    if BOW_VARIANT in variants:
+        scores, bow_info = _bow_scores(rgbs, bow_vocabulary)
+        results[BOW_VARIANT] = _variant_result(scores[mask], labels)
+        logger.info("%s: AP %.4f, max recall@100%%P %.4f", BOW_VARIANT, results[BOW_VARIANT]["ap"], results[BOW_VARIANT]["max_recall_at_p100"])
+        variants = [v for v in variants if v != BOW_VARIANT]
+
     torch.manual_seed(0)  # a random-init trunk is the same one on every call
     if checkpoint is not None:
         trunk_model = load_metricnet(checkpoint)
@@ -166,7 +179,6 @@ def eval_loops(
     trunk = f"{trunk_model.backbone}/{trunk_model.layer} ({origin})"
 
     F_pca = None if pca_dim is None or pca_fit_rgbs is None else _trunk_maps(trunk_model, pca_fit_rgbs)
-    results: dict[str, dict] = {}
     for name in variants:
         trunk_model.set_variant(name)
         enc = MetricNetPlaceEncoder(trunk_model, fp16=fp16)
@@ -175,13 +187,7 @@ def eval_loops(
             fit = enc.descriptors_from_features(F_pca)
             fit = fit.reshape(-1, fit.shape[-1])
             enc.pca_basis = torch.from_numpy(fit_pca_basis(fit, min(pca_dim, *fit.shape)))
-        scores = score_all_pairs(enc, F)[mask]
-        curve = pr_curve(scores, labels)
-        results[name] = {
-            "ap": average_precision(scores, labels),
-            "max_recall_at_p100": max_recall_at_full_precision(scores, labels),
-            "pr": {k: v.tolist() for k, v in curve.items()},
-        }
+        results[name] = _variant_result(score_all_pairs(enc, F)[mask], labels)
         logger.info("%s %s: AP %.4f, max recall@100%%P %.4f", trunk, name, results[name]["ap"], results[name]["max_recall_at_p100"])
 
     report = {
@@ -193,11 +199,33 @@ def eval_loops(
         "fp16": fp16,
         "pca_dim": None if F_pca is None else pca_dim,
         "variants": results,
+        "bow": bow_info,
         "seconds": time.perf_counter() - t0,
     }
     if out_dir is not None:
         write_report(report, Path(out_dir))
     return report
+
+
+def _variant_result(scores: np.ndarray, labels: np.ndarray) -> dict:
+    curve = pr_curve(scores, labels)
+    return {
+        "ap": average_precision(scores, labels),
+        "max_recall_at_p100": max_recall_at_full_precision(scores, labels),
+        "pr": {k: v.tolist() for k, v in curve.items()},
+    }
+
+
+def _bow_scores(rgbs: Sequence[np.ndarray], vocabulary: str | Path | None) -> tuple[np.ndarray, dict]:
+    """(N, N) DBoW2 L1 scores through ``OrbBowPlaceEncoder``'s database, and the vocabulary's description."""
+    from slam.bow import OrbBowPlaceEncoder, OrbVocabulary, bow_score_matrix, default_vocabulary
+
+    voc = OrbVocabulary.load(vocabulary) if vocabulary else default_vocabulary()
+    enc = OrbBowPlaceEncoder(voc)
+    S = bow_score_matrix([enc.encode(rgb) for rgb in rgbs])
+    info = {"n_words": voc.n_words, "k": voc.k, "levels": voc.levels, "train_images": voc.n_train_images,
+            "train_descriptors": voc.n_train_descriptors, "vocabulary": str(vocabulary or "default")}
+    return S, info
 
 
 def write_report(report: dict, out_dir: Path) -> None:

@@ -348,3 +348,51 @@ def test_slam_back_end_imports_no_heavy_libraries():
             "print(bad); sys.exit(1 if bad else 0)")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
     assert res.returncode == 0, res.stdout + res.stderr
+
+
+METRICNET_MIN_SCORE = 0.08
+"""MetricNet (ImageNet MobileNetV2 features.17, 2x2, 240x320) scores on the synthetic room: true loops
+0.10-0.42, other old keyframes 0.01-0.03; with the default min_score 0 every one of those reaches
+geometric verification (61 rejections in a 132-frame run), with 0.08 none does."""
+
+
+def test_metricnet_encoder_closes_the_synthetic_loop():
+    """MetricNet as the place encoder proposes the loop (end of the lap -> its start) that the back end verifies and closes."""
+    if not GEM_WEIGHTS.is_file():
+        pytest.skip(f"ImageNet MobileNetV2 weights not found at {GEM_WEIGHTS}")
+    import torch
+
+    from nets.place_db import MetricNetEncoderConfig, build_metricnet_encoder
+
+    torch.set_num_threads(1)
+    n_loop = 60  # half the frames of the GeM run: twice the step, still tracked
+    ds = build_dataset("synthetic", None, n_frames=n_loop, trajectory="loop", depth_noise_m=0.01, width=320, height=240)
+    system = SlamSystem(SlamConfig(), ds.camera, depth_source=DriftingDepth(n_loop, SCALE_DRIFT))
+    encoder = build_metricnet_encoder(MetricNetEncoderConfig(backbone="mobilenet_v2", input_hw=(240, 320)))
+    records: list[dict] = []
+    cfg = BackendConfig(pose_graph=PoseGraphConfig(mode="sim3"), loop_closing=LoopClosingConfig(min_score=METRICNET_MIN_SCORE))
+    backend = Backend(cfg, system.frontend, encoder, on_record=records.append)
+    system.add_keyframe_listener(backend.on_keyframe)
+    gt = {}
+    for idx, i in enumerate(list(range(n_loop)) + list(range(1, N_EXTRA + 1))):
+        f = ds[i]
+        frame = Frame(idx, idx / ds.fps, f.rgb, f.depth_m, f.T_world_cam)
+        gt[idx] = frame.T_world_cam
+        result, _ = system.process(frame)
+        backend.add_frame(result)
+    n_kf = len(system.keyframes)
+    accepted = [row for row in records if row["status"] == "accepted"]
+    assert accepted, f"MetricNet closed no loop: {loop_summary(records)}"
+    first = accepted[0]
+    print(f"\nMetricNet loop: kf {first['query_kf']} -> kf {first['match_kf']} of {n_kf}, score {first['score']:.3f}, "
+          f"{first['n_inliers']} inliers, scale {first['scale']:.3f}; {loop_summary(records)}")
+    assert first["query_kf"] >= n_kf - 12 and first["match_kf"] <= 4
+    assert first["n_inliers"] >= 40 and first["scale"] == pytest.approx(1.0 + SCALE_DRIFT, abs=0.1)
+    # The threshold keeps wrong places out of verification.
+    assert not [row for row in records if row["reason"] in ("few_ransac_inliers", "ransac_failed", "few_matches")]
+    fi, T_tracked = backend.keyframe_poses(tracked=True)
+    _, T_closed = backend.keyframe_poses()
+    G = np.array([gt[i] for i in fi])
+    before, after = ate(T_tracked, G, "sim3")["rmse"], ate(T_closed, G, "sim3")["rmse"]
+    print(f"keyframe ATE sim3: {before:.4f} -> {after:.4f} m")
+    assert after < 0.6 * before
