@@ -335,6 +335,37 @@ def eval_loops_cmd(
     typer.echo(json.dumps(rep, indent=1, default=str)[:4000])
 
 
+@app.command("eval-depth")
+def eval_depth_cmd(
+    weights: Path = typer.Argument(..., help="Depth checkpoint (semslam train depth)."),
+    dataloader: str = typer.Argument("synthetic", help="Dataset loader."),
+    path: Optional[Path] = typer.Argument(None, help="Dataset path."),
+    kind: str = typer.Option("rgbd", "--kind", help="rgbd (dataset depth) | stereo (SGBM) | posed (sparse triangulated from GT poses)."),
+    sequence: Optional[str] = typer.Option(None, "--sequence", "-s"),
+    start: int = typer.Option(0, "--start"),
+    stop: Optional[int] = typer.Option(None, "--stop"),
+    step: int = typer.Option(1, "--step"),
+    out_dir: Path = typer.Option(Path("results/eval-depth"), "--out-dir", "-o"),
+) -> None:
+    """Depth metrics (rel, rms, log10, delta1-3) with and without median scaling, plus a few PNGs."""
+    import json
+
+    from nets.depth_data import DepthSourceConfig
+    from nets.eval_depth import eval_depth
+
+    src = DepthSourceConfig(kind=kind, loader=dataloader, path=str(path) if path else None, sequence=sequence,
+                            start=start, stop=stop, step=step)
+    typer.echo(json.dumps(eval_depth(weights, src, out_dir), indent=1, default=str))
+
+
+@bench_app.command("depth")
+def bench_depth_cmd(onnx: Optional[Path] = typer.Option(None, "--onnx", help="Also time an exported ONNX model.")) -> None:
+    """Depth networks: ms per frame per input size and thread count, parameters, GMACs."""
+    from nets.bench_depth import bench_depth, format_bench
+
+    typer.echo(format_bench(bench_depth(onnx_weights=onnx)))
+
+
 @bench_app.command("backend")
 def bench_backend_cmd(
     n_keyframes: int = typer.Option(5000, "--keyframes"),

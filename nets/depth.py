@@ -51,8 +51,13 @@ class DepthNetConfig(BaseModel):
     """fcn8s_vgg16: channel multiplier (1 = VGG16 with 4096-channel fc6/fc7; 1/16 for tests)."""
     dropout: float = Field(0.5, ge=0, lt=1)
     """fcn8s_vgg16: dropout after fc6 and fc7."""
-    decoder_channels: tuple[int, int, int, int] = (96, 64, 48, 32)
-    """mobilenet_v2: decoder channels after fusing the stride 16, 8, 4 and 2 skips."""
+    decoder_channels: tuple[int, ...] = (96, 64, 48, 32)
+    """mobilenet_v2: decoder channels after fusing the stride 16, 8, 4 (and 2) skips; 3 values stop at stride 4."""
+    frozen_encoder_blocks: int = Field(0, ge=0, le=18)
+    """mobilenet_v2: the first this-many encoder blocks are not trained (4: up to stride 4; 14: all of
+    stride <= 16, whose features training can then compute once per image; cheaper on a CPU)."""
+    coord_channels: bool = False
+    """mobilenet_v2: feed normalised pixel coordinates to the decoder (helps road scenes; no rotations then)."""
     encoder_weights: str | None = "imagenet"
     """mobilenet_v2: 'imagenet' (../shared/weights/imagenet_mobilenet_v2), a state-dict path, or None (random)."""
     freeze_encoder_bn: bool = True
@@ -107,7 +112,7 @@ def _build_mobilenet(cfg: DepthNetConfig, pretrained: bool) -> nn.Module:
     if pretrained and cfg.encoder_weights:
         weights = IMAGENET_MOBILENET_V2 if cfg.encoder_weights == "imagenet" else Path(cfg.encoder_weights)
     return MobileNetV2Depth(weights, cfg.decoder_channels, cfg.freeze_encoder_bn, cfg.depth_activation,
-                            cfg.depth_prior_m, cfg.confidence)
+                            cfg.depth_prior_m, cfg.confidence, cfg.frozen_encoder_blocks, cfg.coord_channels)
 
 
 def build_depth_net(cfg: DepthNetConfig, pretrained: bool = True) -> nn.Module:
@@ -283,9 +288,14 @@ def export_onnx(weights: str | Path, out_path: str | Path, input_hw: tuple[int, 
     """Export a depth checkpoint to ONNX at a fixed input size (default: the checkpoint's).
 
     The graph has input ``image`` (1, 3, h, w) float32 (ImageNet-normalised) and outputs
-    ``depth_m`` (1, 1, h, w) (and ``confidence``). Uses torch's TorchScript-based exporter, which
-    needs no package beyond torch; checking or running the file needs onnx / onnxruntime.
+    ``depth_m`` (1, 1, h, w) (and ``confidence``). Uses torch's TorchScript-based exporter
+    (``dynamo=False``: no onnxscript needed), which needs the ``onnx`` package; running the file
+    needs ``onnxruntime``.
     """
+    try:
+        import onnx  # noqa: F401
+    except ImportError:
+        raise DepthError("ONNX export needs the onnx package, which is not installed (pip install onnx)") from None
     ckpt = read_checkpoint(weights)
     model, _, pred_cfg = model_from_checkpoint(ckpt, str(weights))
     h, w = input_hw or pred_cfg.input_hw

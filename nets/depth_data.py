@@ -19,8 +19,10 @@ is lost to interpolation.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -103,8 +105,9 @@ class DepthSample:
     name: str = ""
 
 
-def load_source(cfg: DepthSourceConfig, with_neighbours: bool = False) -> list[DepthSample]:
-    """All samples of one source (in memory)."""
+def load_source(cfg: DepthSourceConfig, with_neighbours: bool = False, cache_dir: str | Path | None = None) -> list[DepthSample]:
+    """All samples of one source (in memory). ``cache_dir``: keep triangulated sparse depth there
+    (one ``.npz`` per source configuration), so repeated runs skip the triangulation."""
     import cv2
 
     from slam.datasets import build_dataset
@@ -135,8 +138,19 @@ def load_source(cfg: DepthSourceConfig, with_neighbours: bool = False) -> list[D
             raise DatasetError(f"{ds.description}: kind 'posed' needs poses (this dataset has no ground truth)")
         rgbs = [ds[i].rgb for i in frames]
         poses = ds.gt_poses[cfg.start:stop]
-        grays = [cv2.cvtColor(r, cv2.COLOR_RGB2GRAY) for r in rgbs]
-        points = sparse_depth_sequence(grays, poses, K, cfg.sparse)
+        cache = None
+        if cache_dir is not None:
+            key = hashlib.sha1((cfg.model_dump_json() + ds.description).encode()).hexdigest()[:12]
+            cache = Path(cache_dir) / f"sparse_depth_{key}.npz"
+        if cache is not None and cache.is_file():
+            with np.load(cache) as z:
+                points = [z[f"f{k}"] for k in range(len(frames))]
+        else:
+            grays = [cv2.cvtColor(r, cv2.COLOR_RGB2GRAY) for r in rgbs]
+            points = sparse_depth_sequence(grays, poses, K, cfg.sparse)
+            if cache is not None:
+                cache.parent.mkdir(parents=True, exist_ok=True)
+                np.savez_compressed(cache, **{f"f{k}": p for k, p in enumerate(points)})
         T_cam_world = np.linalg.inv(poses)
         for k in range(0, len(frames), cfg.step):
             nb = []
@@ -199,8 +213,11 @@ class TrainItem:
 
 
 def make_item(s: DepthSample, input_hw: tuple[int, int], aug: AugmentConfig, rng: np.random.Generator,
-              with_sources: bool = False) -> TrainItem:
-    """Resize, augment and crop one sample to the network input (module docstring)."""
+              with_sources: bool = False, flip: bool | None = None) -> TrainItem:
+    """Resize, augment and crop one sample to the network input (module docstring).
+
+    ``flip`` forces the horizontal flip on or off (even with augmentation disabled); None draws it.
+    """
     import cv2
 
     h, w = input_hw
@@ -219,7 +236,8 @@ def make_item(s: DepthSample, input_hw: tuple[int, int], aug: AugmentConfig, rng
     Hs, Ws = max(h, int(round(Hr * scale))), max(w, int(round(Wr * scale)))
     y0 = int(rng.integers(0, Hs - h + 1)) if on else (Hs - h) // 2
     x0 = int(rng.integers(0, Ws - w + 1)) if on else (Ws - w) // 2
-    flip = on and rng.random() < aug.hflip_prob
+    if flip is None:
+        flip = on and rng.random() < aug.hflip_prob
     sx, sy = Ws / Wr, Hs / Hr
 
     def geo(img: np.ndarray, interp: int) -> np.ndarray:

@@ -7,8 +7,8 @@ skip by addition) but with features instead of one-channel scores: a 1x1 lateral
 stride-32 map to ``decoder_channels[0]``; at each finer tap the running map is upsampled
 bilinearly to the tap's size, added to the tap's 1x1 lateral projection and refined by a
 depthwise-separable 3x3 block (depthwise 3x3, BN, ReLU, pointwise 1x1, BN, ReLU). A 3x3 head at
-stride 2 gives the depth logit (plus a confidence logit), which is resized bilinearly to the input
-size. FastDepth (Wofk et al. 2019) showed this shape runs in real time on embedded CPUs.
+the finest tap used (stride 2 with four decoder stages, stride 4 with three) gives the depth logit
+(plus a confidence logit), which is resized bilinearly to the input size. FastDepth (Wofk et al. 2019) showed this shape runs in real time on embedded CPUs.
 
 The ImageNet weights come from a local file (``../shared/weights/imagenet_mobilenet_v2``, a
 state dict of ``mobilenet_v2().features``); nothing is downloaded.
@@ -48,14 +48,19 @@ class MobileNetV2Depth(nn.Module):
 
     encoder_weights: path of the ImageNet ``features`` state dict, or None for random weights (tests,
     or when a full checkpoint is loaded afterwards). decoder_channels: channels after fusing the
-    stride 16, 8, 4 and 2 taps. freeze_encoder_bn: keep the encoder's BatchNorm statistics fixed in
-    training (batches of 4-8 images estimate them badly). depth_activation / depth_prior_m /
-    confidence: as ``FCN8sDepth``.
+    stride 16, 8, 4 (and 2) taps; three values stop the decoder at stride 4. freeze_encoder_bn: keep
+    the encoder's BatchNorm statistics fixed in training (batches of 4-8 images estimate them
+    badly). frozen_encoder_blocks: the first this-many encoder blocks get no gradient (the
+    high-resolution ones dominate CPU training time; 4 = everything up to stride 4; with 14 the
+    whole stride <= 16 part is fixed and ``frozen_features`` can be computed once per image).
+    coord_channels: feed normalised (x, y) pixel coordinates to every decoder block (road
+    scenes: depth of the ground is mostly a function of the image row).
+    depth_activation / depth_prior_m / confidence: as ``FCN8sDepth``.
     """
 
-    def __init__(self, encoder_weights: str | Path | None = None, decoder_channels: tuple[int, int, int, int] = (96, 64, 48, 32),
+    def __init__(self, encoder_weights: str | Path | None = None, decoder_channels: tuple[int, ...] = (96, 64, 48, 32),
                  freeze_encoder_bn: bool = True, depth_activation: str = "exp", depth_prior_m: float = 3.0,
-                 confidence: bool = False):
+                 confidence: bool = False, frozen_encoder_blocks: int = 0, coord_channels: bool = False):
         super().__init__()
         import torchvision
 
@@ -65,16 +70,22 @@ class MobileNetV2Depth(nn.Module):
         if encoder_weights is not None:
             _load_features(features, Path(encoder_weights))
         self.encoder = features[: TAPS[-1] + 1]
+        self.n_frozen = frozen_encoder_blocks
+        for p in self.encoder[:frozen_encoder_blocks].parameters():
+            p.requires_grad_(False)
+        self.coord_channels = coord_channels
+        n_coord = 2 if coord_channels else 0
         c = list(decoder_channels)
-        if len(c) != 4:
-            raise ConfigError(f"decoder_channels needs 4 values (strides 16, 8, 4, 2), got {decoder_channels}")
+        if len(c) not in (3, 4):
+            raise ConfigError(f"decoder_channels needs 3 or 4 values (strides 16, 8, 4[, 2]), got {decoder_channels}")
+        self.taps = TAPS[-len(c) - 1:]
         self.lateral_top = nn.Conv2d(TAP_CHANNELS[-1], c[0], 1)
         self.laterals = nn.ModuleList()
         self.fuse = nn.ModuleList()
         c_run = c[0]
-        for c_tap, c_out in zip(TAP_CHANNELS[-2::-1], c):
+        for c_tap, c_out in zip(TAP_CHANNELS[-2::-1], c):  # zip stops after len(c) taps
             self.laterals.append(nn.Conv2d(c_tap, c_run, 1))
-            self.fuse.append(_dwsep(c_run, c_out))
+            self.fuse.append(_dwsep(c_run + n_coord, c_out))
             c_run = c_out
         self.head = nn.Conv2d(c_run, 2 if confidence else 1, 3, padding=1)
         nn.init.normal_(self.head.weight, std=1e-3)
@@ -88,27 +99,60 @@ class MobileNetV2Depth(nn.Module):
                     m.eval()
         return self
 
-    def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
-        """image: (B, 3, H, W) float, ImageNet-normalised RGB, any H, W >= 32.
+    def _run_encoder(self, x: torch.Tensor, first: int, last: int, taps: list[torch.Tensor]) -> torch.Tensor:
+        for i in range(first, last):
+            x = self.encoder[i](x)
+            if i in self.taps:
+                taps.append(x)
+        return x
+
+    def frozen_features(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The output of the frozen encoder prefix and the taps inside it, without gradient.
+
+        image: (B, 3, H, W) normalised RGB. Returns ``x`` (the prefix output), ``tap0..tapK``
+        and ``hw`` (2,) int64 input size; ``forward(frozen=...)`` continues from them, so training
+        with a frozen prefix can compute it once per image.
+        """
+        taps: list[torch.Tensor] = []
+        with torch.no_grad():
+            x = self._run_encoder(image, 0, self.n_frozen, taps)
+        return {"x": x, **{f"tap{k}": t for k, t in enumerate(taps)}, "hw": torch.tensor(image.shape[-2:])}
+
+    def forward(self, image: torch.Tensor | None = None, frozen: dict[str, torch.Tensor] | None = None) -> dict[str, torch.Tensor]:
+        """image: (B, 3, H, W) float, ImageNet-normalised RGB, any H, W >= 32; or ``frozen``, the
+        batched output of ``frozen_features`` (then ``image`` is not needed).
 
         Returns ``depth_m`` (B, 1, H, W) float > 0 metres, and with ``confidence=True`` also
         ``confidence`` and ``log_sigma`` (B, 1, H, W) (see ``nets.depth_fcn.confidence_outputs``).
         """
-        h, w = image.shape[-2:]
-        taps, x = [], image
-        for i, layer in enumerate(self.encoder):
-            x = layer(x)
-            if i in TAPS:
-                taps.append(x)
+        taps: list[torch.Tensor] = []
+        if frozen is None:
+            h, w = image.shape[-2:]
+            x = self._run_encoder(image, 0, len(self.encoder), taps)
+        else:
+            h, w = (int(v) for v in frozen["hw"].reshape(-1, 2)[0])
+            taps = [frozen[f"tap{k}"] for k in range(sum(1 for key in frozen if key.startswith("tap")))]
+            x = self._run_encoder(frozen["x"], self.n_frozen, len(self.encoder), taps)
         y = self.lateral_top(taps[-1])
         for tap, lateral, fuse in zip(taps[-2::-1], self.laterals, self.fuse):
             y = nnf.interpolate(y, size=tap.shape[-2:], mode="bilinear", align_corners=False)
-            y = fuse(y + lateral(tap))
+            y = y + lateral(tap)
+            if self.coord_channels:
+                y = torch.cat([y, _coords(y)], 1)
+            y = fuse(y)
         score = nnf.interpolate(self.head(y), size=(h, w), mode="bilinear", align_corners=False)
         out = {"depth_m": depth_activation(score[:, :1], self.activation, self.depth_prior_m)}
         if self.confidence:
             out.update(confidence_outputs(score[:, 1:2]))
         return out
+
+
+def _coords(y: torch.Tensor) -> torch.Tensor:
+    """(B, 2, h, w) normalised pixel coordinates in [-1, 1] (x then y) shaped like ``y``."""
+    b, _, h, w = y.shape
+    gy = torch.linspace(-1.0, 1.0, h, dtype=y.dtype).view(1, 1, h, 1).expand(b, 1, h, w)
+    gx = torch.linspace(-1.0, 1.0, w, dtype=y.dtype).view(1, 1, 1, w).expand(b, 1, h, w)
+    return torch.cat([gx, gy], 1)
 
 
 def _load_features(features: nn.Sequential, path: Path) -> None:

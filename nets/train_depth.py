@@ -7,6 +7,11 @@ seed's berHu (plus optional scale-invariant, smoothness, confidence and photomet
 with their known poses. The seed's optimiser is SGD with momentum 0.9 and a step decay
 (lr / 10 every ``lr_step_iterations``); Adam is an option.
 
+CPU budget: with a MobileNetV2 whose first ``frozen_encoder_blocks`` are fixed, the frozen
+prefix is computed once per image and flip (``cache_frozen_features``) and each step runs only the
+rest; on a shared 2-core CPU this made a batch-8 step at 416x128 about 0.65 s instead of tens of
+seconds. One torch thread is much faster than two when other processes load the CPU.
+
 Outputs in ``out_dir``: ``last.pth`` (every validation and at the end), ``best.pth`` (lowest
 validation rel), ``log.jsonl`` (one line per logged step and per validation), ``config.yaml``.
 ``resume`` continues a run from its checkpoint (model, optimiser, scheduler, iteration).
@@ -92,6 +97,10 @@ class TrainDepthConfig(BaseModel):
     """Validate and write last.pth every this many iterations."""
     log_every: int = Field(20, ge=1)
     """Write a log.jsonl line every this many iterations."""
+    cache_frozen_features: bool = True
+    """mobilenet_v2 with frozen_encoder_blocks > 0: compute the frozen encoder prefix once per image
+    and flip (then the only augmentation is the horizontal flip; the rest of ``augment`` is ignored).
+    Makes CPU training many times faster."""
     init_weights: str | None = None
     """Start from this depth checkpoint's model weights (fine-tuning); optimiser state is not taken."""
     resume: str | None = None
@@ -119,10 +128,14 @@ def _to_batch(items: list[TrainItem]) -> dict[str, torch.Tensor]:
     return batch
 
 
-def compute_loss(model: torch.nn.Module, items: list[TrainItem], loss_cfg: LossConfig) -> tuple[torch.Tensor, dict[str, float]]:
-    """Forward one batch and sum the weighted loss terms. Returns (loss, {term: value})."""
+def compute_loss(model: torch.nn.Module, items: list[TrainItem], loss_cfg: LossConfig,
+                 frozen: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+    """Forward one batch and sum the weighted loss terms. Returns (loss, {term: value}).
+
+    frozen: the batched ``frozen_features`` of these items (cached), instead of running the prefix.
+    """
     b = _to_batch(items)
-    out = model(b["image"])
+    out = model(b["image"]) if frozen is None else model(frozen=frozen)
     pred, gt = out["depth_m"], b["depth"]
     mask = gt > 0
     terms: dict[str, torch.Tensor] = {}
@@ -164,10 +177,10 @@ def validate(model: torch.nn.Module, samples: list[DepthSample], input_hw: tuple
     return acc.summary()
 
 
-def _load_samples(sources: list[DepthSourceConfig], with_neighbours: bool) -> list[DepthSample]:
+def _load_samples(sources: list[DepthSourceConfig], with_neighbours: bool, cache_dir: Path | None = None) -> list[DepthSample]:
     out: list[DepthSample] = []
     for src in sources:
-        out += load_source(src, with_neighbours)
+        out += load_source(src, with_neighbours, cache_dir)
     return out
 
 
@@ -234,11 +247,16 @@ def train_depth(cfg: TrainDepthConfig) -> Path:
         opt, sched = build_optimizer(model, cfg)
 
     with_nb = cfg.loss.photometric > 0
-    train_samples = _load_samples(cfg.train, with_nb)
-    val_samples = _load_samples(cfg.val, False) if cfg.val else []
+    train_samples = _load_samples(cfg.train, with_nb, out)
+    val_samples = _load_samples(cfg.val, False, out) if cfg.val else []
     if not train_samples:
         raise ConfigError("no training samples")
     log.info("training %s on %d samples (%d validation), input %s", cfg.net.arch, len(train_samples), len(val_samples), cfg.predictor.input_hw)
+
+    cached = None
+    if cfg.cache_frozen_features and getattr(model, "n_frozen", 0) > 0:
+        cached = _cache_frozen(model, train_samples, cfg, with_nb)
+        log.info("cached frozen encoder features of %d items (sample x flip)", len(cached[0]))
 
     logf = (out / "log.jsonl").open("a")
     t0 = time.perf_counter()
@@ -256,9 +274,15 @@ def train_depth(cfg: TrainDepthConfig) -> Path:
             if cfg.time_limit_min and time.perf_counter() - t0 > 60.0 * cfg.time_limit_min:
                 log.info("time limit of %.1f min reached at iteration %d", cfg.time_limit_min, it)
                 break
-            picks = rng.integers(0, len(train_samples), size=cfg.batch_size)
-            items = [make_item(train_samples[i], cfg.predictor.input_hw, cfg.augment, rng, with_nb) for i in picks]
-            loss, terms = compute_loss(model, items, cfg.loss)
+            if cached is None:
+                picks = rng.integers(0, len(train_samples), size=cfg.batch_size)
+                items = [make_item(train_samples[i], cfg.predictor.input_hw, cfg.augment, rng, with_nb) for i in picks]
+                loss, terms = compute_loss(model, items, cfg.loss)
+            else:
+                picks = rng.integers(0, len(cached[0]), size=cfg.batch_size)
+                items = [cached[0][i] for i in picks]
+                frozen = {k: torch.cat([cached[1][i][k] for i in picks]) for k in cached[1][0]}
+                loss, terms = compute_loss(model, items, cfg.loss, frozen)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -266,7 +290,7 @@ def train_depth(cfg: TrainDepthConfig) -> Path:
             it += 1
             bar.step(f"loss {float(loss.detach()):.3f}")
             if it % cfg.log_every == 0:
-                logf.write(json.dumps({"iteration": it, "loss": float(loss), **terms, "lr": opt.param_groups[0]["lr"],
+                logf.write(json.dumps({"iteration": it, "loss": float(loss.detach()), **terms, "lr": opt.param_groups[0]["lr"],
                                        "elapsed_s": round(time.perf_counter() - t0, 1)}) + "\n")
                 logf.flush()
             if it % cfg.val_every == 0:
@@ -278,6 +302,21 @@ def train_depth(cfg: TrainDepthConfig) -> Path:
             _validate_and_save(model, val_samples, cfg, it, best, checkpoint, logf, t0)
         logf.close()
     return out / "last.pth"
+
+
+def _cache_frozen(model, samples: list[DepthSample], cfg: TrainDepthConfig, with_nb: bool):
+    """Items (plain resize, with and without flip) and their frozen-prefix features, computed once."""
+    model.train()  # frozen encoder BatchNorm in eval mode, as in training
+    plain = cfg.augment.model_copy(update={"enabled": False})
+    flips = (False, True) if cfg.augment.enabled and cfg.augment.hflip_prob > 0 else (False,)
+    rng = np.random.default_rng(cfg.seed)
+    items, feats = [], []
+    for s in samples:
+        for f in flips:
+            it = make_item(s, cfg.predictor.input_hw, plain, rng, with_nb, flip=f)
+            items.append(it)
+            feats.append(model.frozen_features(_to_batch([it])["image"]))
+    return items, feats
 
 
 def _validate_and_save(model, val_samples, cfg: TrainDepthConfig, it: int, best: float, checkpoint, logf, t0: float) -> dict:
