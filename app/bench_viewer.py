@@ -3,8 +3,9 @@
 The same synthetic loop runs with ``NullViewer`` (``--no-viz``) and with ``RerunViewer('rrd')``
 (``--rrd``), interleaved in one process (null, rrd, rrd, null, ... so that drifts in machine load
 hit both alike), over one shared dataset whose texture atlas is built before the first timed run.
-Reports the wall-time ratio (target at most 1.2) and the process CPU-time ratio, which counts
-rerun's background encoding and writing threads too and is less sensitive to other processes.
+Reports the wall-time ratio (target at most 1.2) of the medians and of each back-to-back pair, the
+process CPU-time ratio (which counts rerun's background encoding and writing threads too and is
+less sensitive to other processes), and the share of the wall time spent in ``viewer.update``.
 """
 
 from __future__ import annotations
@@ -52,18 +53,26 @@ def bench_viewer(n_frames: int = 150, width: int = 640, height: int = 480, repea
     warm.close()
 
     times: dict[str, list[tuple[float, float]]] = {"null": [], "rrd": []}
+    pair_ratios, shares = [], []
     rrd_path, summary = tmp / "bench.rrd", None
     for order in [("null", "rrd"), ("rrd", "null")] * repeats:
+        pair = {}
         for kind in order:
             viewer = NullViewer() if kind == "null" else RerunViewer("rrd", rrd_path=rrd_path)
             wall, cpu, summary = _one_run(cfg, dataset, viewer)
             times[kind].append((wall, cpu))
+            pair[kind] = wall
+            if kind == "rrd":
+                shares.append(viewer.update_s / wall)
+        pair_ratios.append(pair["rrd"] / pair["null"])
     med = {k: (statistics.median(w for w, _ in v), statistics.median(c for _, c in v)) for k, v in times.items()}
     out = {
         "n_frames": summary.n_frames, "n_keyframes": summary.n_keyframes, "n_map_points": summary.n_map_points,
         "image_size": f"{width}x{height}", "runs_per_viewer": len(times["rrd"]), "pipeline": "lean (tracking only)" if lean else "demo",
         "wall_s_null": med["null"][0], "wall_s_rrd": med["rrd"][0], "wall_ratio": med["rrd"][0] / med["null"][0],
         "cpu_s_null": med["null"][1], "cpu_s_rrd": med["rrd"][1], "cpu_ratio": med["rrd"][1] / med["null"][1],
+        "pair_wall_ratios": [round(r, 3) for r in pair_ratios], "pair_wall_ratio_median": statistics.median(pair_ratios),
+        "viewer_update_share": statistics.median(shares),
         "rrd_mb": rrd_path.stat().st_size / 1e6, "rrd_path": str(rrd_path),
         "all_wall_s": {k: [round(w, 3) for w, _ in v] for k, v in times.items()},
     }
@@ -74,6 +83,9 @@ def bench_viewer(n_frames: int = 150, width: int = 640, height: int = 480, repea
     t.add_row("wall s (median)", f"{out['wall_s_null']:.2f}", f"{out['wall_s_rrd']:.2f}", f"{out['wall_ratio']:.3f}")
     t.add_row("CPU s (median)", f"{out['cpu_s_null']:.2f}", f"{out['cpu_s_rrd']:.2f}", f"{out['cpu_ratio']:.3f}")
     t.add_row("recording", "", f"{out['rrd_mb']:.1f} MB", "")
+    t.add_row("back-to-back pairs", "", "", " ".join(f"{r:.3f}" for r in pair_ratios))
+    t.add_row("viewer.update share of wall", "", f"{100 * out['viewer_update_share']:.1f} %", "")
+    t.add_row("each run, wall s", " ".join(f"{w:.1f}" for w in out["all_wall_s"]["null"]), " ".join(f"{w:.1f}" for w in out["all_wall_s"]["rrd"]), "")
     Console().print(t)
     Console().print(f"wall-time ratio --rrd / --no-viz: {out['wall_ratio']:.3f} (target <= 1.2)")
     return out

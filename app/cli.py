@@ -10,6 +10,8 @@ from typing import Optional
 
 import typer
 
+from app.viewer_cli import RRD_HELP, SERVE_HELP, VIZ_HELP, bench_viewer_command, view_command
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Monocular semantic SLAM: depth-fed ORB tracking, semantic map, learned loops, rerun.")
 
@@ -87,6 +89,26 @@ def _print_summary(summary) -> None:
     Console().print(t)
 
 
+def _run_with_viewer(cfg, progress: bool, viz: bool, rrd: Optional[Path], serve: bool):
+    """Run the pipeline with the requested viewer (none by default), print the summary."""
+    from app.pipeline import Pipeline
+
+    viewer = None
+    if viz or rrd is not None or serve:
+        from app.viewer_rerun import build_viewer
+
+        viewer = build_viewer(viz, rrd, serve)
+        if serve:
+            typer.echo(f"rerun web viewer: {viewer.web_url}")
+    summary = Pipeline(cfg, viewer=viewer).run(progress=progress)
+    _print_summary(summary)
+    if viewer is not None:
+        from app.viewer_rerun import finish_viewer
+
+        finish_viewer(viewer, summary.run_dir)
+    return summary
+
+
 @app.command()
 def run(
     dataloader: str = typer.Argument(..., help="Dataset loader (see `semslam datasets`)."),
@@ -100,6 +122,9 @@ def run(
     out_dir: Optional[Path] = typer.Option(None, "--out-dir", "-o", help="Results root folder."),
     opt: list[str] = typer.Option([], "--opt", help="Loader option KEY=VALUE (repeatable), e.g. camera=fr1."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    viz: bool = typer.Option(False, "--viz/--no-viz", help=VIZ_HELP),
+    rrd: Optional[Path] = typer.Option(None, "--rrd", help=RRD_HELP),
+    serve: bool = typer.Option(False, "--serve", help=SERVE_HELP),
 ) -> None:
     """Run SLAM on a dataset and write a results folder."""
     from app.config import load_config
@@ -123,8 +148,7 @@ def run(
     if out_dir is not None:
         over["output"] = {"out_dir": str(out_dir)}
     cfg = load_config(config, over)
-    summary = Pipeline(cfg).run(progress=progress)
-    _print_summary(summary)
+    summary = _run_with_viewer(cfg, progress, viz, rrd, serve)
     if summary.interrupted:
         raise typer.Exit(130)
 
@@ -134,6 +158,9 @@ def demo(
     n_frames: int = typer.Option(300, "--n-frames", "-n", help="Frames of the synthetic loop."),
     out_dir: Path = typer.Option(Path("results"), "--out-dir", "-o", help="Results root folder."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar."),
+    viz: bool = typer.Option(False, "--viz/--no-viz", help=VIZ_HELP),
+    rrd: Optional[Path] = typer.Option(None, "--rrd", help=RRD_HELP),
+    serve: bool = typer.Option(False, "--serve", help=SERVE_HELP),
 ) -> None:
     """The whole pipeline on the built-in synthetic room loop (sensor depth = exact synthetic depth)."""
     from app.config import load_config
@@ -141,8 +168,7 @@ def demo(
 
     cfg = load_config(None, {"dataset": {"loader": "synthetic", "options": {"n_frames": n_frames}},
                              "slam": {"depth": {"source": "sensor"}}, "output": {"out_dir": str(out_dir)}})
-    summary = Pipeline(cfg).run(progress=progress)
-    _print_summary(summary)
+    _run_with_viewer(cfg, progress, viz, rrd, serve)
 
 
 @app.command("eval")
@@ -391,6 +417,10 @@ def bench_detectors_cmd(images: Optional[Path] = typer.Argument(None, help="Fold
     from nets.bench_detectors import bench_detectors, format_bench
 
     typer.echo(format_bench(bench_detectors(images)))
+
+
+app.command("view")(view_command)
+bench_app.command("viewer")(bench_viewer_command)
 
 
 def main() -> None:

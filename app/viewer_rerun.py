@@ -20,7 +20,7 @@ Entity tree (timelines ``frame`` = dataset frame index, ``time`` = frame timesta
 - ``world/camera/keypoints``     Points2D, green tracked (inliers) / red untracked
 - ``world/camera/detections``    Boxes2D of the detector (keyframes only), class ids + "name score"
 - ``world/camera/gt_boxes``      Boxes2D of the dataset's own annotations when it has them (synthetic)
-- ``world/camera/depth``         DepthImage, metres (what tracking used: sensor, stereo or network)
+- ``world/camera/depth``         DepthImage, millimetres (what tracking used: sensor, stereo or network)
 - ``world/keyframes/<id>``       Transform3D T_world_kf + LineStrips3D frustum in the keyframe frame
 - ``world/trajectory/estimated`` LineStrips3D of every frame so far, following keyframe corrections
 - ``world/trajectory/gt``        LineStrips3D of the ground truth (static)
@@ -33,9 +33,11 @@ Entity tree (timelines ``frame`` = dataset frame index, ``time`` = frame timesta
   milliseconds plus ``viewer``, this class's own time on the previous frame), ``plots/error/ate_m``
   (ATE RMSE of the frames so far after SE(3) Umeyama alignment, when ground truth exists).
 
-Cost: map points, keyframe frustums, the trajectory, loops and objects are logged on keyframes
-only (and again, all of them, when a keyframe pose changes: a loop closure or any correction);
-images are downscaled; ``log_every_n_frames`` thins images, keypoints and depth further.
+Cost: map points, keyframe frustums, the trajectory and loops are logged on keyframes only, objects
+every ``objects_every_n_keyframes`` (and all of them again when a keyframe pose changes: a loop
+closure or any correction);
+images are downscaled and JPEG-compressed, depth goes every other frame; ``log_every_n_frames``
+thins images, keypoints and depth further.
 
 What it reads from the run (each in one small adapter method below, to rename when they land):
 
@@ -73,7 +75,7 @@ from scipy.spatial.transform import Rotation
 
 from app.viewer import NullViewer, Viewer
 from slam.errors import EvaluationError, SemslamError
-from slam.metrics import ate, read_tum
+from slam.metrics import read_tum, umeyama_alignment
 from slam.types import Camera
 
 log = logging.getLogger(__name__)
@@ -87,18 +89,19 @@ _TRACKED_RGB = np.array([40, 220, 60], np.uint8)
 _UNTRACKED_RGB = np.array([230, 50, 50], np.uint8)
 _TRAJ_RGB = (255, 150, 0)
 _GT_RGB = (40, 200, 90)
-_KF_RGB = (90, 140, 255)
+_KF_RGB = (90, 140, 255, 170)
 _CAMERA_RGB = (255, 230, 0)
 _LOOP_ACCEPTED_RGB = (0, 230, 255)
-_LOOP_REJECTED_RGB = (255, 40, 40)
+_LOOP_REJECTED_RGB = (255, 40, 40, 110)  # translucent: there are many
 _GT_BOX_RGB = (230, 230, 230)
 _UNLABELLED_RGB = (150, 150, 150)
-# Distinct class colours (Tableau 20, strong ones first); class id k gets _PALETTE[(k - 1) % 20].
+# Distinct, saturated class colours dark enough for rerun's light label background (no greys: grey
+# is 'unlabelled'); class id k gets _PALETTE[(k - 1) % 20].
 _PALETTE = np.array([
-    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
-    (227, 119, 194), (188, 189, 34), (23, 190, 207), (127, 127, 127), (174, 199, 232), (255, 187, 120),
-    (152, 223, 138), (255, 152, 150), (197, 176, 213), (196, 156, 148), (247, 182, 210), (219, 219, 141),
-    (158, 218, 229), (199, 199, 199),
+    (31, 119, 180), (230, 110, 0), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+    (210, 70, 170), (150, 150, 0), (0, 160, 180), (0, 80, 160), (180, 60, 0), (0, 120, 60),
+    (160, 0, 60), (90, 50, 160), (170, 120, 0), (0, 130, 130), (190, 0, 190), (90, 110, 0),
+    (230, 0, 0), (60, 60, 200),
 ], np.uint8)
 
 
@@ -123,14 +126,21 @@ class RerunViewerConfig(BaseModel):
     log_depth: bool = True
     """Log the depth image used by tracking, as 16-bit millimetres (clipped at 65.5 m), which rerun's
     file compression takes to about 100 KB for 640x480 at a third of the CPU of a PNG encoder."""
+    depth_every_n_frames: int = Field(2, ge=1)
+    """Log depth on every this-many image logs, and on keyframes (depth is half of the viewer's CPU at 640x480)."""
     map_every_n_keyframes: int = Field(1, ge=1)
     """Re-log the whole map every this-many keyframes (and after every correction)."""
+    objects_every_n_keyframes: int = Field(10, ge=1)
+    """Re-log the object instances every this-many keyframes (and after corrections, and at the end):
+    reading them makes the semantic map recluster (about 40 ms on the demo)."""
     max_map_points: int | None = Field(300_000, ge=1)
     """Log at most this many map points (uniform subsample beyond); None logs all."""
     map_colors: Literal["auto", "class", "rgb"] = "auto"
     """Map point colours: 'class' (AnnotationContext, grey when unlabelled), 'rgb', or 'auto' (class once any point has a label)."""
     frustum_depth_m: float | None = Field(None, gt=0)
     """Depth of the keyframe frustums (the camera's image plane: 3 times it); None: 5 % of the first frame's median depth."""
+    min_detection_score: float = Field(0.25, ge=0, le=1)
+    """Draw detections scoring at least this (the semantic map also fuses weaker ones, softly)."""
     show_gt_boxes: bool = True
     """Draw the dataset's own 2D annotations (synthetic scene) under ``world/camera/gt_boxes``."""
 
@@ -254,6 +264,8 @@ class RerunViewer:
         self.classes = _ClassTable()
         self.n_frames_logged = 0
         """Frames logged on the ``frame`` timeline (for tests and the summary)."""
+        self.update_s = 0.0
+        """Wall time spent in ``update`` so far (seconds): the viewer's own share of a run."""
         self.n_map_logs = 0
         self.last_map_count = 0
         """Points in the last ``world/map/points`` log."""
@@ -335,7 +347,8 @@ class RerunViewer:
         self._log_camera(result.T_world_cam)
         new_kf = result.keyframe_id is not None
         if new_kf or (result.index % self.cfg.log_every_n_frames == 0):
-            self._log_images(frame, result, depth_m)
+            with_depth = new_kf or (result.index // self.cfg.log_every_n_frames) % self.cfg.depth_every_n_frames == 0
+            self._log_images(frame, result, depth_m if with_depth else None)
         self._log_detections(frame, result, state)
 
         # Poses of the frames so far: appended as tracked, replaced by the corrected ones after a correction.
@@ -351,13 +364,15 @@ class RerunViewer:
             n_kf = len(kfs)
             if corrected or (n_kf - 1) % self.cfg.map_every_n_keyframes == 0 or n_kf <= 1:
                 self._log_map(state)
-            self._log_objects(state)
+            if corrected or (n_kf - 1) % self.cfg.objects_every_n_keyframes == 0:
+                self._log_objects(state)
             self._n_kf_seen = n_kf
         self._log_loops(kfs, state, force=bool(corrected))
         self._log_scalars(result, state, len(kfs))
         self._last_state = state
         self.n_frames_logged += 1
         self._viewer_ms = (time.perf_counter() - t0) * 1000.0
+        self.update_s += self._viewer_ms / 1000.0
 
     def close(self) -> None:
         """Log the final corrected trajectory and map, then flush (and finish the file)."""
@@ -507,8 +522,10 @@ class RerunViewer:
             names = [str(n) for n in ann.get("labels", [])]
             ids = [self.classes.id(n) for n in names]
             self._log_classes()
+            # Thin white outlines; the class shows on hover (its label text would be white on light grey).
             rec.log("world/camera/gt_boxes", rr.Boxes2D(array=boxes, array_format=rr.Box2DFormat.XYXY, labels=[f"{n} (gt)" for n in names],
-                                                        class_ids=ids, colors=[_GT_BOX_RGB] * len(ids), draw_order=30.0))
+                                                        show_labels=False, class_ids=ids, colors=[_GT_BOX_RGB] * len(ids),
+                                                        radii=rr.Radius.ui_points(1.0), draw_order=30.0))
 
     def _log_detections(self, frame, result, state) -> None:
         det = self._guard("detections", self._detections, state, result.keyframe_id) if result.keyframe_id is not None else None
@@ -518,6 +535,9 @@ class RerunViewer:
                 self._det_logged = False
             return
         boxes, names, scores = det
+        if scores is not None:
+            keep = scores >= self.cfg.min_detection_score
+            boxes, names, scores = boxes[keep], [n for n, k in zip(names, keep) if k], scores[keep]
         ids = [self.classes.id(n) for n in names]
         self._log_classes()
         labels = names if scores is None else [f"{n} {p:.2f}" for n, p in zip(names, scores)]
@@ -562,13 +582,13 @@ class RerunViewer:
             T = kf.T_world_cam
             self.rec.log(path, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
             if new:
-                self.rec.log(path, rr.LineStrips3D(self._frustum, colors=_KF_RGB, radii=rr.Radius.ui_points(1.0)))
+                self.rec.log(path, rr.LineStrips3D(self._frustum, colors=_KF_RGB, radii=rr.Radius.ui_points(0.75)))
             self._kf_poses[kf.id] = np.array(T, np.float64)
 
     def log_trajectory(self, path: str, positions: np.ndarray, color, static: bool = False) -> None:
         """One polyline through ``positions`` (N, 3) world metres."""
         if len(positions) >= 2:
-            self.rec.log(path, rr.LineStrips3D([np.asarray(positions, np.float32)], colors=color, radii=rr.Radius.ui_points(2.0)), static=static)
+            self.rec.log(path, rr.LineStrips3D([np.asarray(positions, np.float32)], colors=color, radii=rr.Radius.ui_points(2.5)), static=static)
 
     def _log_map(self, state) -> None:
         mp = getattr(getattr(state, "system", None), "frontend", None)
@@ -634,7 +654,7 @@ class RerunViewer:
             strips = [np.array([kf_positions[q], kf_positions[m]], np.float32) for q, m, a in loops
                       if a == accepted and q in kf_positions and m in kf_positions]
             if strips:
-                self.rec.log(path, rr.LineStrips3D(strips, colors=color, radii=rr.Radius.ui_points(2.5 if accepted else 1.5)), static=static)
+                self.rec.log(path, rr.LineStrips3D(strips, colors=color, radii=rr.Radius.ui_points(3.0 if accepted else 0.75)), static=static)
             elif self._n_loops_logged > 0 or static:
                 self.rec.log(path, rr.Clear(recursive=False), static=static)
 
@@ -654,10 +674,9 @@ class RerunViewer:
             rec.log(f"plots/timing_ms/{k}", rr.Scalars(float(v)))
         n = self._n_poses
         if self._gt is not None and 3 <= n <= len(self._gt):
-            try:
-                rec.log("plots/error/ate_m", rr.Scalars(ate(self._poses[:n], self._gt[:n], align="se3")["rmse"]))
-            except EvaluationError:
-                pass  # degenerate (collinear) start: no alignment yet
+            rmse = _ate_rmse(self._poses[:n, :3, 3], self._gt[:n, :3, 3])
+            if rmse is not None:
+                rec.log("plots/error/ate_m", rr.Scalars(rmse))
 
     def _log_classes(self) -> None:
         if self.classes.changed:
@@ -673,6 +692,16 @@ class RerunViewer:
                 self._warned.add(what)
                 log.warning("viewer: cannot read %s from the run (%s: %s); not shown", what, type(e).__name__, e)
             return None
+
+
+def _ate_rmse(est_xyz: np.ndarray, gt_xyz: np.ndarray) -> float | None:
+    """ATE RMSE (metres) of positions (N, 3) after SE(3) Umeyama alignment, as ``slam.metrics.ate``
+    (positions only, without building aligned poses); None while the points are degenerate."""
+    try:
+        R, t, _ = umeyama_alignment(est_xyz, gt_xyz, with_scale=False)
+    except EvaluationError:
+        return None
+    return float(np.sqrt(np.mean(np.sum((est_xyz @ R.T + t - gt_xyz) ** 2, axis=1))))
 
 
 def _object_dict(o: Any) -> dict:
@@ -900,10 +929,8 @@ def _log_results_folder(viewer: RerunViewer, d: Path) -> None:
             for k, v in r.items():
                 if k.endswith("_ms") and v:
                     rec.log(f"plots/timing_ms/{k[:-3]}", rr.Scalars(float(v)))
-        if gt is not None and 3 <= i + 1 <= len(gt) and (i % 5 == 0 or i == len(poses) - 1):
-            try:
-                g = np.linalg.inv(gt[0]) @ gt[:i + 1]
-                rec.log("plots/error/ate_m", rr.Scalars(ate(poses[:i + 1], g, align="se3")["rmse"]))
-            except EvaluationError:
-                pass
+        if gt is not None and 3 <= i + 1 <= len(gt):
+            rmse = _ate_rmse(poses[:i + 1, :3, 3], gt[:i + 1, :3, 3])
+            if rmse is not None:
+                rec.log("plots/error/ate_m", rr.Scalars(rmse))
         viewer.n_frames_logged += 1
