@@ -144,3 +144,26 @@ def backproject(uv: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> np.ndarra
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Row-wise Hamming distance of two (N, 32) uint8 descriptor arrays -> (N,) int."""
     return _POPCOUNT[np.bitwise_xor(a, b)].sum(axis=1, dtype=np.int32)
+
+
+def select_matches(q: np.ndarray, t: np.ndarray, dist: np.ndarray, max_hamming: int, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one matches from candidate pairs (query ``q[k]``, target ``t[k]``, Hamming ``dist[k]``).
+
+    Each query keeps its nearest target if it is within ``max_hamming`` and below ``ratio`` times its
+    second-nearest candidate; then each target keeps its nearest query. Returns (q, t) index arrays.
+    """
+    order = np.lexsort((dist, q))
+    q, t, dist = q[order], t[order], dist[order]
+    first = np.ones(len(q), bool)
+    first[1:] = q[1:] != q[:-1]
+    best = np.nonzero(first)[0]
+    second = np.minimum(best + 1, len(q) - 1)
+    has_second = (best + 1 < len(q)) & (q[second] == q[best])
+    d2 = np.where(has_second, dist[second], 256)
+    good = (dist[best] <= max_hamming) & (dist[best] < ratio * d2)
+    qb, tb, db = q[best][good], t[best][good], dist[best][good]
+    order = np.lexsort((db, tb))
+    qb, tb = qb[order], tb[order]
+    keep = np.ones(len(tb), bool)
+    keep[1:] = tb[1:] != tb[:-1]
+    return qb[keep], tb[keep]

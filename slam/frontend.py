@@ -22,7 +22,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from slam.features import FeatureConfig, Features, OrbExtractor, extract_features, hamming
+from slam.features import FeatureConfig, Features, OrbExtractor, extract_features, hamming, select_matches
 from slam.geometry import T_to_rvec_tvec, inv_se3, project, rotation_angle_deg, rvec_tvec_to_T, transform
 from slam.pose_optimizer import refine_pose
 from slam.types import Camera
@@ -342,25 +342,8 @@ class Frontend:
             return empty, point_ids
         pi, ki = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
         dist = hamming(self.map.desc[point_ids[pi]], feats.desc[ki])
-        # Best and second-best candidate per map point.
-        order = np.lexsort((dist, pi))
-        pi, ki, dist = pi[order], ki[order], dist[order]
-        first = np.ones(len(pi), bool)
-        first[1:] = pi[1:] != pi[:-1]
-        best = np.nonzero(first)[0]
-        second = np.minimum(best + 1, len(pi) - 1)
-        has_second = (best + 1 < len(pi)) & (pi[second] == pi[best])
-        d1 = dist[best]
-        d2 = np.where(has_second, dist[second], 256)
-        good = (d1 <= cfg.max_hamming) & (d1 < cfg.ratio * d2)
-        best = best[good]
-        pi_b, ki_b, d_b = pi[best], ki[best], dist[best]
-        # One map point per keypoint: keep the smallest distance.
-        order = np.lexsort((d_b, ki_b))
-        ki_b, pi_b = ki_b[order], pi_b[order]
-        uniq = np.ones(len(ki_b), bool)
-        uniq[1:] = ki_b[1:] != ki_b[:-1]
-        return _Matches(ki_b[uniq], point_ids[pi_b[uniq]]), point_ids
+        pi, ki = select_matches(pi, ki, dist, cfg.max_hamming, cfg.ratio)
+        return _Matches(ki, point_ids[pi]), point_ids
 
     def _relocalize(self, feats: Features) -> tuple[np.ndarray, _Matches, int] | None:
         """Match descriptors against the points of recent keyframes without a pose prior, then PnP RANSAC."""

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from slam.features import hamming
+from slam.features import hamming, select_matches
 from slam.geometry import project
 from slam.pose_optimizer import refine_pose
 
@@ -211,22 +211,8 @@ def guided_matches(S_a_b: np.ndarray, p_b: np.ndarray, desc_b: np.ndarray, uv_a:
         return empty, empty
     pb, pa = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
     dist = hamming(desc_b[valid[pb]], desc_a[pa])
-    order = np.lexsort((dist, pb))
-    pb, pa, dist = pb[order], pa[order], dist[order]
-    first = np.ones(len(pb), bool)
-    first[1:] = pb[1:] != pb[:-1]
-    best = np.nonzero(first)[0]
-    second = np.minimum(best + 1, len(pb) - 1)
-    has_second = (best + 1 < len(pb)) & (pb[second] == pb[best])
-    d2 = np.where(has_second, dist[second], 256)
-    good = (dist[best] <= max_hamming) & (dist[best] < ratio * d2)
-    ib, ia, d = valid[pb[best][good]], pa[best][good], dist[best][good]
-    # One b-point per a-keypoint: the closest in descriptor space.
-    order = np.lexsort((d, ia))
-    ia, ib = ia[order], ib[order]
-    keep = np.ones(len(ia), bool)
-    keep[1:] = ia[1:] != ia[:-1]
-    return ia[keep], ib[keep]
+    ib, ia = select_matches(pb, pa, dist, max_hamming, ratio)
+    return ia, valid[ib]
 
 
 def refine_similarity(S_a_b: np.ndarray, p_b: np.ndarray, uv_a: np.ndarray, K: np.ndarray, sigma_px: np.ndarray,
