@@ -35,21 +35,24 @@ Entity tree (timelines ``frame`` = dataset frame index, ``time`` = frame timesta
 
 Cost: map points, keyframe frustums, the trajectory and loops are logged on keyframes only, objects
 every ``objects_every_n_keyframes`` (and all of them again when a keyframe pose changes: a loop
-closure or any correction);
-images are downscaled and JPEG-compressed, depth goes every other frame; ``log_every_n_frames``
-thins images, keypoints and depth further.
+closure or any correction); images are downscaled and JPEG-compressed, depth goes every other
+frame; ``log_every_n_frames`` thins images, keypoints and depth further. A file-only recording
+batches rows for 5 s into large chunks.
 
-What it reads from the run (each in one small adapter method below, to rename when they land):
+What it reads from the run (each in one small adapter method below; ``_field`` accepts several
+spellings, so a rename elsewhere is one word here):
 
 - ``state.system.keyframes`` (``Keyframe.id``, ``.T_world_cam``), ``state.system.frontend.map``
-  (``MapPoints.xyz``, ``.color``, ``.alive``), ``state.final_poses()``: the core of this version.
-- ``state.backend.loop_records``: list of dicts (or objects) with ``query_kf``, ``match_kf`` and
-  ``status`` ('accepted' / 'rejected'); see ``_loop_records``.
-- ``state.semantic``: ``class_names`` (id -> name), ``point_labels`` ((M,) int class id per map
-  point row, -1 none; an array or a method returning one), ``detections`` (keyframe id -> dict or
-  object with ``boxes_xyxy`` (K, 4), ``labels`` (K,) names or ids, optional ``scores``), and
-  ``objects`` (list with ``class_name``, ``center_world`` (3,), ``size_m`` (3,), ``R_world_obj``
-  (3, 3)); see ``_point_labels``, ``_detections`` and ``_objects``.
+  (``MapPoints.xyz``, ``.color``, ``.alive``, ``.n_alive``), ``state.final_poses()`` (after a
+  correction).
+- ``state.backend.loop_records``: list of dicts with ``query_kf``, ``match_kf`` and ``status``
+  ('accepted' / 'rejected'); see ``_loop_records``.
+- ``state.semantic`` (``maps.semantic_map.SemanticMap``): ``label_names`` (index -> name,
+  'background' = unlabelled), ``point_labels`` ((M,) int per map point row), ``detections_by_kf``
+  (keyframe id -> ``Detections``: ``boxes_xyxy`` (K, 4), ``class_ids`` into its ``class_names``,
+  ``scores``) and ``objects`` (``ObjectInstance``: ``class_name``, ``center_world`` (3,),
+  ``size_m`` (3,), ``R_world_obj`` (3, 3), ``instance_id``, ``score``); see ``_point_labels``,
+  ``_detections`` and ``_objects``.
 """
 
 from __future__ import annotations
@@ -57,14 +60,13 @@ from __future__ import annotations
 import csv
 import json
 import logging
-import math
 import os
 import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Iterable, Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
