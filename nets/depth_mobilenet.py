@@ -16,6 +16,7 @@ state dict of ``mobilenet_v2().features``); nothing is downloaded.
 
 from __future__ import annotations
 
+from slam.paths import shared_dir
 import logging
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from slam.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
-IMAGENET_MOBILENET_V2 = Path(__file__).resolve().parents[2] / "shared" / "weights" / "imagenet_mobilenet_v2" / "mobilenet_v2_imagenet_features.pth"
+IMAGENET_MOBILENET_V2 = shared_dir() / "weights" / "imagenet_mobilenet_v2" / "mobilenet_v2_imagenet_features.pth"
 """Default location of the ImageNet MobileNetV2 ``features`` state dict."""
 
 TAPS = (1, 3, 6, 13, 17)

@@ -8,6 +8,7 @@ oracle of the synthetic scene is not a network and lives in ``maps.oracle``.
 
 from __future__ import annotations
 
+from slam.paths import shared_dir
 import os
 from pathlib import Path
 from typing import Callable
@@ -59,7 +60,7 @@ def default_weight_dirs() -> list[Path]:
     dirs = []
     if os.environ.get("SEMSLAM_WEIGHTS"):
         dirs.append(Path(os.environ["SEMSLAM_WEIGHTS"]))
-    dirs.append(Path(__file__).resolve().parents[2] / "shared" / "weights")
+    dirs.append(shared_dir() / "weights")
     dirs.append(Path.home() / ".cache" / "semslam" / "weights")
     return dirs
 

@@ -39,6 +39,7 @@ reach the trunk through ``F_c``).
 
 from __future__ import annotations
 
+from slam.paths import shared_dir
 import logging
 import math
 import re
@@ -69,7 +70,7 @@ INPUT_HW = (240, 320)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
-SHARED_WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "shared" / "weights"
+SHARED_WEIGHTS_DIR = shared_dir() / "weights"
 _DEFAULT_WEIGHT_FILES = {
     "alexnet": ("alexnet-owt-7be5be79.pth",),
     "mobilenet_v2": ("mobilenet_v2-b0353104.pth", "mobilenet_v2-7ebf99e0.pth"),

@@ -10,6 +10,7 @@ non-negative), computed against every stored keyframe in one matrix product
 
 from __future__ import annotations
 
+from slam.paths import shared_dir
 from pathlib import Path
 
 import cv2
@@ -21,7 +22,7 @@ from slam.loop_closing import GlobalDescriptorIndex
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "shared" / "weights" / "imagenet_mobilenet_v2" / "mobilenet_v2_imagenet_features.pth"
+DEFAULT_WEIGHTS = shared_dir() / "weights" / "imagenet_mobilenet_v2" / "mobilenet_v2_imagenet_features.pth"
 
 
 def gem(F: torch.Tensor, p: float = 3.0, eps: float = 1e-6) -> torch.Tensor:

@@ -19,6 +19,7 @@ epochs, batch 64 pairs, early stopping on validation AP. Checkpoints ``last.pt``
 
 from __future__ import annotations
 
+from slam.paths import shared_dir
 import json
 import logging
 import math
@@ -38,7 +39,7 @@ from slam.errors import ConfigError, DatasetError
 
 logger = logging.getLogger(__name__)
 
-_KITTI07 = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_odometry_07_f0000-0159"
+_KITTI07 = shared_dir() / "data" / "kitti_odometry_07_f0000-0159"
 
 
 class PairSource(BaseModel):

@@ -18,6 +18,7 @@ numpy + OpenCV only (``slam`` imports no torch).
 
 from __future__ import annotations
 
+from slam.paths import shared_dir
 import hashlib
 import logging
 import os
@@ -223,7 +224,7 @@ def l1_score(v1: np.ndarray, v2: np.ndarray) -> float:
 # ----------------------------------------------------------------------------------------------
 # Default vocabulary (trained on the fly, cached outside git)
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
+SHARED = shared_dir()
 
 
 def default_training_images(max_per_source: int = 60) -> tuple[list[np.ndarray], list[str]]:

@@ -13,12 +13,9 @@ def find_shared_data() -> Path:
     env = os.environ.get("SEMSLAM_SHARED_DATA")
     if env:
         return Path(env)
-    repo = Path(__file__).resolve().parents[1]
-    for parent in repo.parents:
-        cand = parent / "shared" / "data"
-        if cand.is_dir():
-            return cand
-    return repo.parent / "shared" / "data"
+    from slam.paths import shared_dir
+
+    return shared_dir() / "data"
 
 
 @pytest.fixture(scope="session")

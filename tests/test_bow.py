@@ -1,6 +1,7 @@
 """ORB bag of words (slam.bow): TF-IDF and the DBoW2 L1 score against hand-computed values, the
 inverted-file query against per-pair scores, save/load, and real loops on the RTAB-Map samples."""
 
+from slam.paths import shared_dir
 import math
 import subprocess
 import sys
@@ -14,7 +15,7 @@ from slam.bow import (
 )
 from slam.loop_closing import PlaceEncoder
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
+SHARED = shared_dir()
 RTABMAP = SHARED / "data" / "rtabmap_loop_closure_samples"
 KITTI = SHARED / "data" / "kitti_odometry_07_f0000-0159"
 

@@ -3,6 +3,7 @@ hand-computed values, the label space, and a fine-tuning smoke run on a generate
 
 from __future__ import annotations
 
+from slam.paths import shared_dir
 import re
 import subprocess
 import sys
@@ -17,7 +18,7 @@ from slam.detection import Detections, box_iou, detect_frame
 from slam.errors import DetectorError
 from slam.labels import canonical_name, resolve_classes
 
-WEIGHTS = Path(__file__).resolve().parents[2] / "shared" / "weights"
+WEIGHTS = shared_dir() / "weights"
 ONNX_MISSING = not (WEIGHTS / "yolox_nano" / "yolox_nano.onnx").is_file() or not (WEIGHTS / "fastestdet" / "FastestDet.onnx").is_file()
 
 

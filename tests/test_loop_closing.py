@@ -9,6 +9,7 @@ else the GT-pose oracle (``OraclePlaceEncoder`` in conftest).
 
 from __future__ import annotations
 
+from slam.paths import shared_dir
 import csv
 import math
 import subprocess
@@ -35,7 +36,7 @@ from slam.types import Frame
 N_LOOP = 120
 N_EXTRA = 12
 SCALE_DRIFT = 0.3
-GEM_WEIGHTS = Path(__file__).resolve().parents[2] / "shared" / "weights" / "imagenet_mobilenet_v2" / "mobilenet_v2_imagenet_features.pth"
+GEM_WEIGHTS = shared_dir() / "weights" / "imagenet_mobilenet_v2" / "mobilenet_v2_imagenet_features.pth"
 
 
 class DriftingDepth:

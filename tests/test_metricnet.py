@@ -1,6 +1,7 @@
 """MetricNet: CWM and SMM against hand-computed values, the trunk's shapes, the place database,
 a training step, the loop metrics, and real loop detection on RTAB-Map's corridor samples."""
 
+from slam.paths import shared_dir
 import math
 from pathlib import Path
 
@@ -40,7 +41,7 @@ from nets.train_metricnet import (
 from slam.errors import ConfigError
 
 torch.set_num_threads(1)
-SHARED = Path(__file__).resolve().parents[2] / "shared"
+SHARED = shared_dir()
 RTABMAP = SHARED / "data" / "rtabmap_loop_closure_samples"
 MOBILENET = SHARED / "weights" / "imagenet_mobilenet_v2" / "mobilenet_v2_imagenet_features.pth"
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from slam.paths import shared_dir
 import copy
 import json
 import os
@@ -18,7 +19,7 @@ from slam import metrics
 from slam.errors import EvaluationError
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+DATA = shared_dir() / "data"
 TUM = DATA / "tum_rgbd_groundtruth_only_evo"
 KITTI_GT = DATA / "kitti_odometry_gt" / "poses"
 STAT_KEYS = ("rmse", "mean", "median", "std", "min", "max")

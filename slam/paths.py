@@ -1,0 +1,22 @@
+"""Where the shared read-only data and weights live: ``../shared`` beside the repository.
+
+``$SEMSLAM_SHARED`` overrides it; otherwise the first ancestor folder of the repository that holds
+a ``shared/`` folder is used (so a clone anywhere below the project root still finds it).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+
+def shared_dir() -> Path:
+    """The shared folder (may not exist: callers check and explain what is missing)."""
+    env = os.environ.get("SEMSLAM_SHARED")
+    if env:
+        return Path(env)
+    repo = Path(__file__).resolve().parents[1]
+    for parent in repo.parents:
+        if (parent / "shared").is_dir():
+            return parent / "shared"
+    return repo.parent / "shared"
