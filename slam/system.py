@@ -61,9 +61,11 @@ class SlamSystem:
         result.timings_ms = {"depth": t_depth, **result.timings_ms}
         if result.keyframe_id is not None:
             kf = self.frontend.keyframes[result.keyframe_id]
+            # Listeners see depth in the map's current scale (a Sim(3) correction rescales it).
+            depth_kf = depth if self.frontend.depth_scale == 1.0 else depth * np.float32(self.frontend.depth_scale)
             for fn in self._listeners:
                 t1 = time.perf_counter()
-                fn(kf, frame, depth)
+                fn(kf, frame, depth_kf)
                 name = getattr(fn, "__qualname__", "listener").split(".")[0].lower()
                 result.timings_ms[name] = result.timings_ms.get(name, 0.0) + (time.perf_counter() - t1) * 1000.0
         return result, depth
