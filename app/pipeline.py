@@ -21,7 +21,6 @@ from app.viewer import NullViewer, Viewer
 from slam.backend import Backend
 from slam.datasets import Dataset, build_dataset
 from slam.errors import SemslamError
-from slam.geometry import inv_se3
 from slam.metrics import evaluate
 from slam.system import SlamSystem
 
@@ -135,8 +134,8 @@ class Pipeline:
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(cfg.torch_threads)
         self.viewer = viewer or NullViewer()
-        self.trajectory: list[tuple[int, float, np.ndarray, int, np.ndarray]] = []
-        """Per frame: (index, timestamp_s, T_world_cam as tracked, reference keyframe id, T_kf_cam)."""
+        self.trajectory: list[tuple[int, float, np.ndarray]] = []
+        """Per frame: (index, timestamp_s, T_world_cam as tracked); corrected poses come from the back end."""
 
     def _on_loop(self, row: dict) -> None:
         if self._writer is not None:
@@ -146,8 +145,8 @@ class Pipeline:
 
     def tracked_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """Timestamps (N,) and poses (N, 4, 4) of every processed frame as tracked (before loop corrections)."""
-        return (np.array([t for _, t, *_ in self.trajectory]),
-                np.array([T for _, _, T, *_ in self.trajectory]).reshape(-1, 4, 4))
+        return (np.array([t for _, t, _ in self.trajectory]),
+                np.array([T for _, _, T in self.trajectory]).reshape(-1, 4, 4))
 
     def final_poses(self) -> tuple[np.ndarray, np.ndarray]:
         """Timestamps (N,) and poses (N, 4, 4) of every processed frame, following pose-graph corrections."""
@@ -156,7 +155,7 @@ class Pipeline:
         if len(idx) != len(t_tracked):
             # Frames before the first keyframe (no map yet) keep their tracked pose.
             by_index = dict(zip(idx.tolist(), poses))
-            poses = np.array([by_index.get(i, P_tracked[k]) for k, (i, *_) in enumerate(self.trajectory)]).reshape(-1, 4, 4)
+            poses = np.array([by_index.get(i, P_tracked[k]) for k, (i, _, _) in enumerate(self.trajectory)]).reshape(-1, 4, 4)
         return t_tracked, poses
 
     def run(self, progress: bool = True) -> RunSummary:
@@ -189,9 +188,7 @@ class Pipeline:
                         writer.map_points(self.system.frontend.map)
                         if self.semantic is not None:
                             self.semantic.write(writer.dir)
-                ref = kfs[-1] if kfs else None
-                T_kf_cam = inv_se3(ref.T_world_cam) @ result.T_world_cam if ref else np.eye(4)
-                self.trajectory.append((i, result.timestamp_s, result.T_world_cam, ref.id if ref else -1, T_kf_cam))
+                self.trajectory.append((i, result.timestamp_s, result.T_world_cam))
                 total = (time.perf_counter() - t0) * 1000.0
                 writer.frame(result, total)
                 for k, v in {"load": t_load, **result.timings_ms, "total": total}.items():

@@ -29,6 +29,7 @@ from scipy.spatial.transform import Rotation
 
 from slam.metrics import TrajectoryWriter, write_kitti, write_tum
 
+KEYFRAME_COLUMNS = ["kf_id", "frame_index", "timestamp_s", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]
 TIMING_COLUMNS = ["depth", "features", "matching", "pnp", "refine", "relocalize", "mapping"]
 
 
@@ -55,6 +56,10 @@ def pose_to_tum_fields(T: np.ndarray) -> list[float]:
     return [*T[:3, 3].tolist(), *q.tolist()]
 
 
+def _keyframe_row(kf) -> list:
+    return [kf.id, kf.frame_index, f"{kf.timestamp_s:.9f}", *[f"{v:.9f}" for v in pose_to_tum_fields(kf.T_world_cam)]]
+
+
 class ResultsWriter:
     """Appends per-frame results to the run folder and flushes them, so a crash leaves readable files."""
 
@@ -63,7 +68,7 @@ class ResultsWriter:
         self.poses = TrajectoryWriter(self.dir / "poses_tum.txt", self.dir / "poses_kitti.txt")
         self._kf_file = open(self.dir / "keyframes.csv", "w", newline="")
         self._kf = csv.writer(self._kf_file)
-        self._kf.writerow(["kf_id", "frame_index", "timestamp_s", "tx", "ty", "tz", "qx", "qy", "qz", "qw"])
+        self._kf.writerow(KEYFRAME_COLUMNS)
         self._t_file = open(self.dir / "timings.csv", "w", newline="")
         self._t = csv.writer(self._t_file)
         self._t.writerow(["frame_index", "state", "n_matches", "n_inliers", "keyframe_id", *[f"{c}_ms" for c in TIMING_COLUMNS], "other_ms", "total_ms"])
@@ -94,16 +99,15 @@ class ResultsWriter:
         self._t_file.flush()
 
     def keyframe(self, kf) -> None:
-        self._kf.writerow([kf.id, kf.frame_index, f"{kf.timestamp_s:.9f}", *[f"{v:.9f}" for v in pose_to_tum_fields(kf.T_world_cam)]])
+        self._kf.writerow(_keyframe_row(kf))
         self._kf_file.flush()
 
     def rewrite_keyframes(self, keyframes) -> None:
         tmp = self.dir / "keyframes.csv.tmp"
         with open(tmp, "w", newline="") as f:
             w = csv.writer(f)
-            w.writerow(["kf_id", "frame_index", "timestamp_s", "tx", "ty", "tz", "qx", "qy", "qz", "qw"])
-            for kf in keyframes:
-                w.writerow([kf.id, kf.frame_index, f"{kf.timestamp_s:.9f}", *[f"{v:.9f}" for v in pose_to_tum_fields(kf.T_world_cam)]])
+            w.writerow(KEYFRAME_COLUMNS)
+            w.writerows(_keyframe_row(kf) for kf in keyframes)
         self._kf_file.close()
         os.replace(tmp, self.dir / "keyframes.csv")
         self._kf_file = open(self.dir / "keyframes.csv", "a", newline="")

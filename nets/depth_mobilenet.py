@@ -16,7 +16,6 @@ state dict of ``mobilenet_v2().features``); nothing is downloaded.
 
 from __future__ import annotations
 
-from slam.paths import shared_dir
 import logging
 from pathlib import Path
 
@@ -26,6 +25,7 @@ from torch import nn
 
 from nets.depth_fcn import confidence_outputs, depth_activation
 from slam.errors import ConfigError
+from slam.paths import shared_dir
 
 log = logging.getLogger(__name__)
 

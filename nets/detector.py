@@ -8,7 +8,6 @@ oracle of the synthetic scene is not a network and lives in ``maps.oracle``.
 
 from __future__ import annotations
 
-from slam.paths import shared_dir
 import os
 from pathlib import Path
 from typing import Callable
@@ -18,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from slam.detection import Detector
 from slam.errors import DetectorError
 from slam.labels import resolve_classes
+from slam.paths import shared_dir
 
 _REGISTRY: dict[str, Callable[..., Detector]] = {}
 

@@ -39,7 +39,6 @@ reach the trunk through ``F_c``).
 
 from __future__ import annotations
 
-from slam.paths import shared_dir
 import logging
 import math
 import re
@@ -50,6 +49,7 @@ import torch.nn.functional as nnf
 from torch import nn
 
 from slam.errors import ConfigError
+from slam.paths import shared_dir
 
 logger = logging.getLogger(__name__)
 

@@ -157,8 +157,8 @@ class PlaceDatabase:
         return M.float().clamp(0.0, 1.0)
 
 
-class MetricNetEncoderConfig(BaseModel):
-    """The MetricNet place encoder of loop closing (``semslam run`` selects it by name)."""
+class MetricNetModelConfig(BaseModel):
+    """The MetricNet network: trunk, tap, grid and score (shared by the encoder and training)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -171,15 +171,21 @@ class MetricNetEncoderConfig(BaseModel):
     variant: str = "metricnet"
     """Score formula (nets.metricnet.VARIANTS)."""
     weights: str | None = None
-    """ImageNet trunk checkpoint; None = look in ../shared/weights and the torch hub cache; 'random'."""
+    """ImageNet trunk checkpoint; None = look in ../shared/weights and the torch hub cache (else random
+    with a warning); 'random'."""
+    input_hw: tuple[int, int] = INPUT_HW
+    """Network input size (height, width) in pixels; images are resized to it."""
+
+
+class MetricNetEncoderConfig(MetricNetModelConfig):
+    """The MetricNet place encoder of loop closing (``semslam run`` selects it by name)."""
+
     checkpoint: str | None = None
     """A MetricNet checkpoint from `semslam train metricnet` (overrides backbone/layer/weights)."""
     fp16: bool = False
     """Store descriptors as float16 (half the bytes)."""
     pca_path: str | None = None
     """A .npy (D, k) basis from fit_pca_basis, applied to every patch vector (None = full size)."""
-    input_hw: tuple[int, int] = INPUT_HW
-    """Network input size (height, width) in pixels; images are resized to it."""
     device: str = "cpu"
     """Torch device of the trunk."""
 

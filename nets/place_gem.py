@@ -10,7 +10,6 @@ non-negative), computed against every stored keyframe in one matrix product
 
 from __future__ import annotations
 
-from slam.paths import shared_dir
 from pathlib import Path
 
 import cv2
@@ -19,6 +18,7 @@ import torch
 
 from slam.errors import ConfigError
 from slam.loop_closing import GlobalDescriptorIndex
+from slam.paths import shared_dir
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

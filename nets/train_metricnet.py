@@ -19,7 +19,6 @@ epochs, batch 64 pairs, early stopping on validation AP. Checkpoints ``last.pt``
 
 from __future__ import annotations
 
-from slam.paths import shared_dir
 import json
 import logging
 import math
@@ -33,9 +32,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
 from nets.eval_loops import average_precision, candidate_mask, load_loop_dataset
-from nets.metricnet import INPUT_HW, MetricNet, describe_features, parse_variant
-from nets.place_db import images_to_tensor
+from nets.metricnet import MetricNet, describe_features, parse_variant
+from nets.place_db import MetricNetModelConfig, images_to_tensor
 from slam.errors import ConfigError, DatasetError
+from slam.paths import shared_dir
 
 logger = logging.getLogger(__name__)
 
@@ -64,25 +64,11 @@ class PairSource(BaseModel):
     3.3:1 frames to look like 4:3 test images); None = resize the whole image."""
 
 
-class MetricNetTrainConfig(BaseModel):
-    """`semslam train metricnet`: the network, the pairs, the optimiser (seed defaults)."""
+class MetricNetTrainConfig(MetricNetModelConfig):
+    """`semslam train metricnet`: the network (``MetricNetModelConfig``), the pairs, the optimiser (seed defaults)."""
 
-    model_config = ConfigDict(extra="forbid")
-
-    backbone: Literal["alexnet", "mobilenet_v2"] = "mobilenet_v2"
-    """Trunk (alexnet has no ImageNet weights here unless a local checkpoint exists)."""
-    layer: str | None = None
-    """Trunk tap; None = the backbone's default (nets.metricnet.DEFAULT_LAYER)."""
-    grid: int = Field(2, ge=1, le=8)
-    """Patch grid of the trained score."""
-    variant: str = "metricnet"
-    """Score formula trained through (nets.metricnet.VARIANTS)."""
-    weights: str | None = None
-    """ImageNet trunk checkpoint (None = the local default file, else random with a warning; 'random')."""
     trainable_blocks: int | None = Field(1, ge=1)
     """Trained parameterised modules at the end of the trunk (None = all, end to end)."""
-    input_hw: tuple[int, int] = INPUT_HW
-    """Network input size (height, width), pixels."""
 
     sources: list[PairSource] = Field(default_factory=lambda: [PairSource()])
     """Pair sources; pairs are built within each source."""

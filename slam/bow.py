@@ -18,7 +18,6 @@ numpy + OpenCV only (``slam`` imports no torch).
 
 from __future__ import annotations
 
-from slam.paths import shared_dir
 import hashlib
 import logging
 import os
@@ -27,6 +26,8 @@ from typing import Iterable, Sequence
 
 import cv2
 import numpy as np
+
+from slam.paths import shared_dir
 
 log = logging.getLogger(__name__)
 

@@ -1,7 +1,6 @@
 """ORB bag of words (slam.bow): TF-IDF and the DBoW2 L1 score against hand-computed values, the
 inverted-file query against per-pair scores, save/load, and real loops on the RTAB-Map samples."""
 
-from slam.paths import shared_dir
 import math
 import subprocess
 import sys
@@ -14,6 +13,7 @@ from slam.bow import (
     BowDatabase, OrbBowPlaceEncoder, OrbVocabulary, bow_score_matrix, l1_score, orb_descriptors, train_vocabulary,
 )
 from slam.loop_closing import PlaceEncoder
+from slam.paths import shared_dir
 
 SHARED = shared_dir()
 RTABMAP = SHARED / "data" / "rtabmap_loop_closure_samples"

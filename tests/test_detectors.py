@@ -3,7 +3,6 @@ hand-computed values, the label space, and a fine-tuning smoke run on a generate
 
 from __future__ import annotations
 
-from slam.paths import shared_dir
 import re
 import subprocess
 import sys
@@ -17,6 +16,7 @@ from nets.voc_eval import GroundTruth, evaluate_detections, format_eval, read_vo
 from slam.detection import Detections, box_iou, detect_frame
 from slam.errors import DetectorError
 from slam.labels import canonical_name, resolve_classes
+from slam.paths import shared_dir
 
 WEIGHTS = shared_dir() / "weights"
 ONNX_MISSING = not (WEIGHTS / "yolox_nano" / "yolox_nano.onnx").is_file() or not (WEIGHTS / "fastestdet" / "FastestDet.onnx").is_file()

@@ -9,7 +9,6 @@ else the GT-pose oracle (``OraclePlaceEncoder`` in conftest).
 
 from __future__ import annotations
 
-from slam.paths import shared_dir
 import csv
 import math
 import subprocess
@@ -29,6 +28,7 @@ from slam.loop_closing import (
     loop_summary,
 )
 from slam.metrics import align, ate
+from slam.paths import shared_dir
 from slam.pose_graph import PoseGraphConfig
 from slam.system import SlamConfig, SlamSystem
 from slam.types import Frame

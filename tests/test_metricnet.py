@@ -1,7 +1,6 @@
 """MetricNet: CWM and SMM against hand-computed values, the trunk's shapes, the place database,
 a training step, the loop metrics, and real loop detection on RTAB-Map's corridor samples."""
 
-from slam.paths import shared_dir
 import math
 from pathlib import Path
 
@@ -39,6 +38,7 @@ from nets.train_metricnet import (
     train_metricnet,
 )
 from slam.errors import ConfigError
+from slam.paths import shared_dir
 
 torch.set_num_threads(1)
 SHARED = shared_dir()

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from slam.paths import shared_dir
 import copy
 import json
 import os
@@ -17,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from slam import metrics
 from slam.errors import EvaluationError
+from slam.paths import shared_dir
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = shared_dir() / "data"
