@@ -53,6 +53,8 @@ class ObjectRecord(BaseModel):
     n_points: int = Field(ge=1)
     keyframes: list[int]
     """Keyframes whose detections of the class contain the object's points."""
+    support_extension_m: float = Field(0.0, ge=0)
+    """How far the box reaches below the observed points, down to the surface it rests on."""
 
 
 class ObjectsFile(BaseModel):

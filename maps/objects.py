@@ -7,6 +7,13 @@ labels change or poses are corrected, and instance ids are kept across recluster
 overlap, so an object seen again keeps its id and two instances that grow together merge (the
 older id survives). Boxes are computed from the current positions each time they are asked for,
 so they follow pose-graph corrections.
+
+Support completion: an object whose bottom was cut by the image's lower border in every detection
+(a crate on the floor seen from standing height) has an unobserved lower part, and its box would
+float above the floor. When "up" is known, its top was seen and background points below its
+footprint form a supporting surface (the floor, a table top) within ``support_max_gap_m``, the box
+is extended down to that surface (the prior that objects rest on something, as in CubeSLAM's
+ground-plane objects). The record says by how much (``support_extension_m``).
 """
 
 from __future__ import annotations
@@ -41,11 +48,24 @@ class ObjectsConfig(BaseModel):
     merge_fraction: float = Field(0.2, gt=0, le=1)
     """Two components of a class merge (the same object seen again without shared detections, e.g.
     after a loop) when this fraction of the smaller one lies within ``cluster_radius_m`` of the other."""
+    merge_shared_keyframes: int = Field(2, ge=1)
+    """Two components of a class merge when they passed the same detections' depth gates in this many
+    keyframes and lie within ``merge_gap_m``: one box, one object (parts split by an untextured area)."""
+    merge_gap_m: float = Field(0.5, gt=0)
+    """The largest gap between two components merged for sharing detections."""
     upright_axis: tuple[float, float, float] | None = None
     """World direction of "up" when known: boxes rotate about it only (yaw)."""
     upright_from_cameras: bool = True
     """Without ``upright_axis``, take "up" as the mean of the keyframes' camera up axes (-y) when they
     agree (cameras held upright, heading varying); otherwise boxes follow the points' principal axes."""
+    support_completion: bool = True
+    """Extend bottom-cut objects down to the supporting surface below them (see the module docstring)."""
+    support_max_gap_m: float = Field(1.0, gt=0)
+    """The supporting surface must lie at most this far below the lowest observed point."""
+    support_margin_m: float = Field(0.25, ge=0)
+    """Background points within this horizontal margin of the box's footprint may support it."""
+    support_min_points: int = Field(10, ge=1)
+    """A supporting surface needs this many background points in its 3 cm height bin."""
     keep_overlap: float = Field(0.3, gt=0, le=1)
     """A new component keeps an old instance's id when at least this fraction of the smaller of the
     two is shared."""
@@ -70,6 +90,8 @@ class ObjectInstance:
     R_world_obj: np.ndarray
     point_ids: np.ndarray
     keyframe_ids: list[int] = field(default_factory=list)
+    support_extension_m: float = 0.0
+    """How far the box was extended below the observed points to its supporting surface (0 = not)."""
 
     @property
     def n_points(self) -> int:
@@ -87,7 +109,17 @@ class ObjectInstance:
             "R_world_obj": [[float(v) for v in row] for row in self.R_world_obj],
             "n_points": int(self.n_points),
             "keyframes": [int(k) for k in self.keyframe_ids],
+            "support_extension_m": round(float(self.support_extension_m), 4),
         }
+
+
+def _detection_sets(obs_point: np.ndarray, obs_det: np.ndarray, det_of_class: np.ndarray, det_kf: np.ndarray | None = None):
+    """det_sets(points) -> {detection id: keyframe id} of the class's detections whose gate the points passed."""
+    def det_sets(group: np.ndarray) -> dict[int, int]:
+        d = obs_det[np.isin(obs_point, group)]
+        d = np.unique(d[det_of_class[d]])
+        return {int(k): int(det_kf[k]) if det_kf is not None else int(k) for k in d}
+    return det_sets
 
 
 def oriented_box(xyz: np.ndarray, quantile: float = 0.0, up: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -118,6 +150,21 @@ def oriented_box(xyz: np.ndarray, quantile: float = 0.0, up: np.ndarray | None =
     lo = np.quantile(local, quantile, axis=0) if quantile > 0 else local.min(axis=0)
     hi = np.quantile(local, 1 - quantile, axis=0) if quantile > 0 else local.max(axis=0)
     return mean + R @ ((lo + hi) / 2), hi - lo, R
+
+
+def estimate_floor(heights: np.ndarray, camera_heights: np.ndarray, min_points: int = 50, bin_m: float = 0.03) -> float | None:
+    """Height of the floor (or road): the densest ``bin_m`` level of background points below every
+    camera, or None with fewer than ``min_points`` there. heights, camera_heights: (N,), (K,) along up."""
+    if len(camera_heights) == 0:
+        return None
+    h = heights[heights < np.min(camera_heights) - 0.2]
+    if len(h) < min_points:
+        return None
+    bins = np.floor(h / bin_m).astype(np.int64)
+    ids, counts = np.unique(bins, return_counts=True)
+    if counts.max() < min_points:
+        return None
+    return float(np.median(h[bins == ids[np.argmax(counts)]]))
 
 
 def estimate_up(R_world_cams: np.ndarray, min_agreement: float = 0.8) -> np.ndarray | None:
@@ -179,7 +226,8 @@ class ObjectMap:
             if len(pts) < cfg.min_points:
                 continue
             comps = self._components(xyz[pts], pts, obs_point, obs_det, det_label == c)
-            groups = self._merge_overlapping([pts[comps == k] for k in np.unique(comps)], xyz)
+            groups = self._merge_overlapping([pts[comps == k] for k in np.unique(comps)], xyz,
+                                             _detection_sets(obs_point, obs_det, det_label == c, det_kf))
             groups = [g for g in groups if len(g) >= cfg.min_points and n_keyframes(g, c) >= cfg.min_keyframes]
             for g in sorted(groups, key=len, reverse=True):
                 k = self._inherit_id(g, old, new_members, label_names[c])
@@ -203,9 +251,14 @@ class ObjectMap:
         g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)) if len(pairs) else coo_matrix((n, n))
         return connected_components(g, directed=False)[1]
 
-    def _merge_overlapping(self, groups: list[np.ndarray], xyz: np.ndarray) -> list[np.ndarray]:
-        """Union groups (point id arrays) of which ``merge_fraction`` of the smaller lies within the radius of the larger."""
-        r, groups = self.cfg.cluster_radius_m, sorted(groups, key=len, reverse=True)
+    def _merge_overlapping(self, groups: list[np.ndarray], xyz: np.ndarray, det_sets: callable) -> list[np.ndarray]:
+        """Union groups (point id arrays) of which ``merge_fraction`` of the smaller lies within the
+        radius of the larger, or that passed the same detections' depth gates in at least
+        ``merge_shared_keyframes`` keyframes and lie within ``merge_gap_m`` of each other (parts of
+        one object split by an untextured stretch). det_sets(points) -> {detection id: keyframe id}."""
+        cfg = self.cfg
+        r, groups = cfg.cluster_radius_m, sorted(groups, key=len, reverse=True)
+        dets = [det_sets(g) for g in groups]
         parent = list(range(len(groups)))
 
         def find(i: int) -> int:
@@ -214,16 +267,19 @@ class ObjectMap:
                 i = parent[i]
             return i
 
-        lo = [xyz[g].min(axis=0) - r for g in groups]
-        hi = [xyz[g].max(axis=0) + r for g in groups]
+        reach = max(r, cfg.merge_gap_m)
+        lo = [xyz[g].min(axis=0) - reach for g in groups]
+        hi = [xyz[g].max(axis=0) + reach for g in groups]
         trees: dict[int, cKDTree] = {}
         for i in range(len(groups)):
             for j in range(i + 1, len(groups)):
                 if np.any(lo[i] > hi[j]) or np.any(lo[j] > hi[i]) or find(i) == find(j):
                     continue
                 tree = trees.setdefault(i, cKDTree(xyz[groups[i]]))
-                dist, _ = tree.query(xyz[groups[j]], distance_upper_bound=r)
-                if np.isfinite(dist).mean() >= self.cfg.merge_fraction:
+                dist, _ = tree.query(xyz[groups[j]], distance_upper_bound=reach)
+                shared_kfs = {dets[i][d] for d in dets[i].keys() & dets[j].keys()}
+                if (np.mean(dist <= r) >= cfg.merge_fraction
+                        or (len(shared_kfs) >= cfg.merge_shared_keyframes and np.isfinite(dist).any())):
                     parent[find(j)] = find(i)
         merged: dict[int, list[np.ndarray]] = {}
         for i, g in enumerate(groups):
@@ -251,11 +307,15 @@ class ObjectMap:
         self._next_id += 1
         return k
 
-    def instances(self, xyz: np.ndarray, probs_of: callable, det_info: callable, up: np.ndarray | None = None) -> list[ObjectInstance]:
+    def instances(self, xyz: np.ndarray, probs_of: callable, det_info: callable, up: np.ndarray | None = None,
+                  background: np.ndarray | None = None, floor_height: float | None = None) -> list[ObjectInstance]:
         """Instances with boxes from the current positions ``xyz`` (M, 3).
 
         probs_of(point_ids, class_name) -> (N,) fused probabilities; det_info(point_ids, class_name)
-        -> (mean detection score, keyframe ids). up: (3,) world up for upright boxes, or None.
+        -> (mean detection score, keyframe ids, bottom cut in every detection, top cut in every
+        detection). up: (3,) world up for upright boxes, or None. background: (B, 3) world points
+        labelled background, for support completion (None = no completion). floor_height: height
+        (along ``up``) of the map's floor, the support used where none is found under an object.
         """
         cfg = self.cfg
         out = []
@@ -263,6 +323,43 @@ class ObjectMap:
             pts = self._members[k]
             name = self._class[k]
             center, size, R = oriented_box(xyz[pts], cfg.box_quantile, up)
-            score, kfs = det_info(pts, name)
-            out.append(ObjectInstance(k, name, score, float(np.mean(probs_of(pts, name))), center, size, R, pts.copy(), kfs))
+            score, kfs, bottom_cut, top_cut = det_info(pts, name)
+            ext = 0.0
+            if cfg.support_completion and up is not None and background is not None and bottom_cut and not top_cut:
+                center, size, ext = self._complete_to_support(center, size, R, background, floor_height)
+            out.append(ObjectInstance(k, name, score, float(np.mean(probs_of(pts, name))), center, size, R, pts.copy(), kfs, ext))
         return out
+
+    def _complete_to_support(self, center: np.ndarray, size: np.ndarray, R: np.ndarray, background: np.ndarray,
+                             floor_height: float | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+        """Extend an upright box (R[:, 2] = up) down to the highest supporting surface below it.
+
+        The surface is the densest 3 cm height bin of the background points under the footprint (plus
+        a margin), between the box bottom and ``support_max_gap_m`` below; it needs
+        ``support_min_points`` points and half of those below the box (a level surface, not the
+        object's own unlabelled sides). Without one, the floor (``floor_height`` along R[:, 2]) if it
+        lies in that range. Returns the new centre, size and the extension in metres (0 when no surface is found).
+        """
+        cfg = self.cfg
+        local = (background - center) @ R
+        half = size / 2
+        bottom = -half[2]
+        sel = ((np.abs(local[:, 0]) <= half[0] + cfg.support_margin_m) & (np.abs(local[:, 1]) <= half[1] + cfg.support_margin_m)
+               & (local[:, 2] < bottom - 0.03) & (local[:, 2] >= bottom - cfg.support_max_gap_m))
+        surface = None
+        if sel.sum() >= cfg.support_min_points:
+            h = local[sel, 2]
+            bins = np.floor((h - bottom) / 0.03).astype(np.int64)  # negative: below the box
+            ids, counts = np.unique(bins, return_counts=True)
+            if counts.max() >= max(cfg.support_min_points, 0.5 * len(h)):  # one level, not a vertical side
+                surface = float(np.median(h[bins == ids[np.argmax(counts)]]))
+        if surface is None and floor_height is not None:
+            floor_local = floor_height - float(center @ R[:, 2])
+            if bottom - cfg.support_max_gap_m <= floor_local < bottom - 0.03:
+                surface = floor_local
+        if surface is None:
+            return center, size, 0.0
+        ext = bottom - surface
+        new_size = size.copy()
+        new_size[2] += ext
+        return center - R[:, 2] * (ext / 2), new_size, float(ext)

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from maps.objects import ObjectInstance, ObjectMap, ObjectsConfig, estimate_up
+from maps.objects import ObjectInstance, ObjectMap, ObjectsConfig, estimate_floor, estimate_up
 from slam.detection import Detections, Detector, detect_frame
 from slam.frontend import Keyframe, MapPoints
 from slam.geometry import inv_se3, transform
@@ -67,9 +67,14 @@ class SemanticConfig(BaseModel):
     depth_band_rel: float = Field(0.12, gt=0)
     """Half-width of the depth gate relative to the dominant depth."""
     depth_band_extent: float = Field(0.4, ge=0)
-    """The gate widens to this times the object's metric size implied by the box (short side)."""
+    """The gate widens to this times the object's metric size implied by the box (its short side, or
+    the side the image border does not cut)."""
     min_box_points: int = Field(4, ge=1)
     """A detection with fewer keypoints with depth inside gives no evidence."""
+    min_cut_width: float = Field(0.12, ge=0, lt=1)
+    """A detection cut by the left or right image border and narrower than this fraction of the image
+    width gives no evidence (neither class nor background): such a sliver of an object is mostly
+    the background beside it, which then dominates the box's depth."""
     objects: ObjectsConfig = ObjectsConfig()
     """Instance clustering."""
 
@@ -109,6 +114,7 @@ class SemanticMap:
         self._det_kf: list[int] = []
         self._det_label: list[int] = []
         self._det_score: list[float] = []
+        self._det_cut: list[tuple[bool, bool]] = []  # (bottom, top) image border cuts each detection
         self._objects = ObjectMap(cfg.objects)
         self._dirty = False
         self.timings_ms: dict[str, list[float]] = {"detect": [], "fusion": []}
@@ -169,11 +175,12 @@ class SemanticMap:
             box, lab, s = dets.boxes_xyxy[j].astype(np.float64), int(labels[j]), float(dets.scores[j])
             inside = _inside(uv, box, None if dets.masks is None else dets.masks[j])
             in_box_any |= inside
+            if _border_sliver(box, self.camera, cfg.min_cut_width):
+                continue
             z0 = _dominant_depth(all_uv, all_z, box, cfg.depth_kde_rel, cfg.min_box_points)
             if z0 is None or not inside.any():
                 continue
-            short_px = min(box[2] - box[0], box[3] - box[1])
-            half = max(cfg.depth_band_rel * z0, cfg.depth_band_extent * short_px * z0 / self.camera.fx)
+            half = max(cfg.depth_band_rel * z0, cfg.depth_band_extent * _size_px(box, self.camera) * z0 / self.camera.fx)
             gate = inside & (z > 0) & (np.abs(z - z0) <= half)
             rejected |= inside & ~gate
             idx = np.nonzero(gate)[0]
@@ -186,6 +193,8 @@ class SemanticMap:
             self._det_kf.append(kf.id)
             self._det_label.append(lab)
             self._det_score.append(s)
+            _, _, top, bottom = _border_cut(box, self.camera)
+            self._det_cut.append((bottom, top))
             self._obs_point.append(pid[idx])
             self._obs_det.append(np.full(len(idx), uid, np.int64))
         self.n_in_box[pid[in_box_any]] += 1
@@ -252,7 +261,13 @@ class SemanticMap:
             self._objects.recluster(xyz, self.point_labels, self.label_names, self._usable(), obs_p, obs_d,
                                     np.asarray(self._det_label, np.int64), np.asarray(self._det_kf, np.int64))
             self._dirty = False
-        return self._objects.instances(xyz, self._probs_of, self._det_info, self.up_axis())
+        usable = self._usable()
+        background = xyz[usable & (self.point_labels == 0)]
+        up = self.up_axis()
+        floor = None
+        if up is not None and self.keyframes:
+            floor = estimate_floor(background @ up, np.array([kf.T_world_cam[:3, 3] for kf in self.keyframes]) @ up)
+        return self._objects.instances(xyz, self._probs_of, self._det_info, up, background, floor)
 
     def up_axis(self) -> np.ndarray | None:
         """World up (3,) for upright boxes: configured, else estimated from the keyframes' cameras, else None."""
@@ -271,16 +286,19 @@ class SemanticMap:
     def _probs_of(self, pts: np.ndarray, name: str) -> np.ndarray:
         return self.class_probabilities(pts)[:, self._label_of[name]]
 
-    def _det_info(self, pts: np.ndarray, name: str) -> tuple[float, list[int]]:
+    def _det_info(self, pts: np.ndarray, name: str) -> tuple[float, list[int], bool, bool]:
+        """Mean score, keyframe ids, and whether every detection was cut at the bottom / the top of
+        the image, over the detections of ``name`` that contain points ``pts``."""
         obs_p, obs_d = self._obs_arrays()
         lab = self._label_of[name]
         det_label = np.asarray(self._det_label, np.int64)
         sel = np.isin(obs_p, pts) & (det_label[obs_d] == lab) if len(obs_p) else np.zeros(0, bool)
         dets = np.unique(obs_d[sel])
         if len(dets) == 0:
-            return 0.0, []
+            return 0.0, [], False, False
         scores = np.asarray(self._det_score)[dets]
-        return float(scores.mean()), sorted({int(self._det_kf[d]) for d in dets})
+        cut = np.asarray(self._det_cut, bool).reshape(-1, 2)[dets]
+        return float(scores.mean()), sorted({int(self._det_kf[d]) for d in dets}), bool(cut[:, 0].all()), bool(cut[:, 1].all())
 
     def summary(self) -> dict:
         """Counts for logs and metrics: labelled points per class, objects, fusion cost."""
@@ -358,6 +376,34 @@ def _inside(uv: np.ndarray, box: np.ndarray, mask: np.ndarray | None) -> np.ndar
         vi = np.clip(np.floor(uv[:, 1]).astype(int), 0, h - 1)
         ok &= mask[vi, ui]
     return ok
+
+
+def _border_cut(box: np.ndarray, camera: Camera, margin: float = 0.02) -> tuple[bool, bool, bool, bool]:
+    """Whether ``box`` (xyxy pixels) reaches the (left, right, top, bottom) image border, within
+    ``margin`` of the image size (detectors' boxes of cut objects stop a few pixels short)."""
+    mx, my = max(1.0, margin * camera.width), max(1.0, margin * camera.height)
+    return (bool(box[0] <= mx), bool(box[2] >= camera.width - 1 - mx),
+            bool(box[1] <= my), bool(box[3] >= camera.height - 1 - my))
+
+
+def _size_px(box: np.ndarray, camera: Camera) -> float:
+    """The object's size in pixels implied by ``box`` (xyxy): its short side, or, when the image
+    border cuts one dimension (a crate cut by the lower border), the other one."""
+    w, h = box[2] - box[0], box[3] - box[1]
+    left, right, top, bottom = _border_cut(box, camera)
+    cut_x, cut_y = left or right, top or bottom
+    if cut_y and not cut_x:
+        return float(w)
+    if cut_x and not cut_y:
+        return float(h)
+    return float(min(w, h) if not cut_x else max(w, h))
+
+
+def _border_sliver(box: np.ndarray, camera: Camera, min_width: float) -> bool:
+    """True when ``box`` (xyxy pixels) reaches the left or right image border and is narrower than
+    ``min_width`` of the image width."""
+    left, right, _, _ = _border_cut(box, camera)
+    return bool((left or right) and box[2] - box[0] < min_width * camera.width)
 
 
 def _centrality(uv: np.ndarray, box: np.ndarray, edge_weight: float) -> np.ndarray:

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from maps.objects import ObjectMap, ObjectsConfig, estimate_up, oriented_box
+from maps.objects import ObjectMap, ObjectsConfig, estimate_floor, estimate_up, oriented_box
 from maps.oracle import OracleDetector
 from maps.semantic_map import SemanticConfig, SemanticMap
 from slam.detection import Detections
@@ -140,6 +140,61 @@ def test_instances_merge_when_seen_again_and_keep_ids():
     assert len(two_kf.instance_ids) == 1, "an object detected in one keyframe only is not an instance"
 
 
+def test_parts_of_one_detection_merge_only_with_two_shared_keyframes():
+    rng = np.random.default_rng(3)
+    body = rng.normal([0, 0, 0], 0.05, (60, 3))
+    corner = rng.normal([0.5, 0, 0], 0.01, (30, 3))  # 0.3 m gap, same boxes: one object
+    xyz = np.vstack([body, corner])
+    labels, usable = np.ones(90, np.int64), np.ones(90, bool)
+    det_label, det_kf = np.array([1, 1]), np.array([4, 5])
+    both = (np.concatenate([np.arange(90), np.arange(90)]), np.repeat([0, 1], 90))
+    one = (np.concatenate([np.arange(90), np.arange(60)]), np.repeat([0, 1], [90, 60]))
+    om = ObjectMap(ObjectsConfig(min_points=10))
+    om.recluster(xyz, labels, ["background", "cat"], usable, *both, det_label, det_kf)
+    assert len(om.instance_ids) == 1
+    om = ObjectMap(ObjectsConfig(min_points=10, min_keyframes=1))
+    om.recluster(xyz, labels, ["background", "cat"], usable, *one, det_label, det_kf)
+    assert len(om.instance_ids) == 2, "one shared keyframe is not enough"
+
+
+def test_support_completion_extends_bottom_cut_boxes_to_the_floor():
+    rng = np.random.default_rng(4)
+    top = np.column_stack([rng.uniform(-0.4, 0.4, 300), rng.uniform(-0.3, 0.3, 300), rng.uniform(0.55, 0.6, 300)])
+    floor = np.column_stack([rng.uniform(-1, 1, 400), rng.uniform(-1, 1, 400), rng.normal(0, 0.005, 400)])
+    floor = floor[(np.abs(floor[:, 0]) > 0.45) | (np.abs(floor[:, 1]) > 0.35)]
+    up = np.array([0, 0, 1.0])
+    assert estimate_floor(floor[:, 2], np.array([1.4, 1.5])) == pytest.approx(0, abs=0.01)
+    assert estimate_floor(floor[:, 2], np.array([-0.1])) is None, "the floor lies below the cameras"
+    om = ObjectMap(ObjectsConfig(min_points=10, min_keyframes=1))
+    om.recluster(top, np.ones(300, np.int64), ["background", "cup"], np.ones(300, bool),
+                 np.arange(300), np.zeros(300, np.int64), np.array([1]), np.array([0]))
+
+    def boxes(bottom_cut, top_cut, background, floor_h=None):
+        info = lambda pts, name: (0.9, [0], bottom_cut, top_cut)  # noqa: E731
+        return om.instances(top, lambda p, n: np.ones(len(p)), info, up, background, floor_h)[0]
+
+    o = boxes(True, False, floor)
+    assert o.support_extension_m == pytest.approx(0.55, abs=0.02)
+    assert o.center_world[2] == pytest.approx(0.3, abs=0.02) and o.size_m[2] == pytest.approx(0.6, abs=0.02)
+    assert boxes(False, False, floor).support_extension_m == 0, "a seen bottom is not moved"
+    assert boxes(True, True, floor).support_extension_m == 0, "cut at both ends: no completion"
+    far = floor[np.hypot(floor[:, 0], floor[:, 1]) > 0.9]
+    assert boxes(True, False, far).support_extension_m == 0, "no surface under the footprint"
+    assert boxes(True, False, far, floor_h=0.0).support_extension_m == pytest.approx(0.55, abs=0.02), "the map's floor"
+    assert boxes(True, False, far, floor_h=-2.0).support_extension_m == 0, "floor beyond support_max_gap_m"
+
+
+def test_border_sliver_gives_no_evidence():
+    mp, uv, z, kind = _scene()
+    sem = _semantic(mp)
+    sliver = Detections(np.array([[0, 60, 30, 180]], np.float32), [0], [0.9], CLASSES)  # cut by the left border
+    sem.add_detections(_keyframe(0, uv, z), sliver)
+    inside = (uv[:, 0] <= 30) & (uv[:, 1] >= 60) & (uv[:, 1] <= 180)
+    assert inside.sum() > 3
+    assert np.all(sem.point_labels[inside] == 0) and np.all(sem.n_gated[inside] == 0)
+    assert np.all(sem._evidence[inside, 0] == 0), "no background evidence either"
+
+
 @pytest.fixture(scope="module")
 def synthetic_run():
     """The synthetic loop (60 frames, 320x240) with the ground-truth oracle, corrected to GT poses."""
@@ -178,11 +233,12 @@ def test_oracle_objects_recovered_where_they_are(synthetic_run):
         (o,) = [o for o in objs if o.class_name == ob["class_name"]]
         c = transform(T_gt_est, o.center_world[None])[0]
         err = c - ob["center_world"]
-        assert np.linalg.norm(err[:2]) < 0.2, (ob["class_name"], err)
-        # Billboards are seen whole: 10 cm in 3D. The crates' lower 20-35 cm never enter the image
-        # (seen from 1.3 m above, the image's lower edge cuts them), so their centres sit high.
-        bound = 0.1 if ob["class_name"] in ("person", "motorcycle") else 0.35
-        assert np.linalg.norm(err) < bound, (ob["class_name"], err)
+        # The crates' lower parts never enter the image (seen from 1.4 m up, the image's lower edge
+        # cuts them): support completion extends them to the floor. At this resolution and frame
+        # step the cat's far side is barely seen (11 cm); the demo's 300 frames at 640x480 give < 10 cm.
+        assert np.linalg.norm(err) < 0.12, (ob["class_name"], err)
+        crate = ob["class_name"] in ("cat", "cup", "book")
+        assert (o.support_extension_m > 0.2) == crate, (ob["class_name"], o.support_extension_m)
         assert o.score == pytest.approx(0.9) and len(o.keyframe_ids) >= 2
     # Boxes followed the correction (they are recomputed from the moved points).
     moved = [np.linalg.norm(o.center_world - before[o.instance_id]) for o in objs if o.instance_id in before]
