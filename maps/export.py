@@ -33,6 +33,17 @@ log = logging.getLogger(__name__)
 FORMATS = ("ply", "pcd", "objects", "colmap")
 
 
+class ModelPoseRecord(BaseModel):
+    """An object's pose by ICP to its class's model point cloud."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    model: str
+    T_world_model: list[list[float]] = Field(min_length=4, max_length=4)
+    fitness: float = Field(ge=0, le=1)
+    rmse_m: float = Field(ge=0)
+
+
 class ObjectRecord(BaseModel):
     """One object in ``objects.json``."""
 
@@ -55,6 +66,8 @@ class ObjectRecord(BaseModel):
     """Keyframes whose detections of the class contain the object's points."""
     support_extension_m: float = Field(0.0, ge=0)
     """How far the box reaches below the observed points, down to the surface it rests on."""
+    model_pose: ModelPoseRecord | None = None
+    """Present when ``semantic.object_models`` has a model of the class."""
 
 
 class ObjectsFile(BaseModel):

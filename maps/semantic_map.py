@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from maps.object_pose import ObjectPose, load_model_points, register_to_model
 from maps.objects import ObjectInstance, ObjectMap, ObjectsConfig, estimate_floor, estimate_up
 from slam.detection import Detections, Detector, detect_frame
 from slam.frontend import Keyframe, MapPoints
@@ -77,6 +78,11 @@ class SemanticConfig(BaseModel):
     the background beside it, which then dominates the box's depth."""
     objects: ObjectsConfig = ObjectsConfig()
     """Instance clustering."""
+    object_models: dict[str, str] = Field(default_factory=dict)
+    """Class name -> model point cloud (PLY/PCD, metres, model frame): instances of the class get a
+    6-DoF pose by ICP to it in ``objects.json`` (``maps.object_pose``; seed 003's second stage)."""
+    model_max_corr_m: float = Field(0.02, gt=0)
+    """ICP correspondence distance of the final stage, and the fitness radius."""
 
 
 class SemanticMap:
@@ -300,6 +306,18 @@ class SemanticMap:
         cut = np.asarray(self._det_cut, bool).reshape(-1, 2)[dets]
         return float(scores.mean()), sorted({int(self._det_kf[d]) for d in dets}), bool(cut[:, 0].all()), bool(cut[:, 1].all())
 
+    def object_poses(self, objects: list[ObjectInstance] | None = None,
+                     models: dict[str, np.ndarray] | None = None) -> dict[int, ObjectPose]:
+        """{instance id: pose} of the instances whose class has a model (``models`` {class: (M, 3)
+        points}, default: ``cfg.object_models`` loaded from disk), by ICP to the model."""
+        if models is None:
+            models = {canonical_name(c): load_model_points(p) for c, p in self.cfg.object_models.items()}
+        objects = self.objects if objects is None else objects
+        xyz = self.map_points.xyz
+        return {o.instance_id: register_to_model(xyz[o.point_ids], models[o.class_name], o.center_world, o.R_world_obj,
+                                                 self.cfg.model_max_corr_m, o.class_name)
+                for o in objects if o.class_name in models}
+
     def summary(self) -> dict:
         """Counts for logs and metrics: labelled points per class, objects, fusion cost."""
         usable = self._usable()
@@ -333,7 +351,14 @@ class SemanticMap:
         meta = {"detector": self.source, "oracle": self.is_oracle, "label_names": self.label_names}
         if self.is_oracle:
             meta["note"] = "labels come from the synthetic scene's ground-truth boxes (oracle stand-in), not from a detector"
-        _atomic_text(d / "objects.json", json.dumps({**meta, "objects": [o.to_json() for o in self.objects]}, indent=1))
+        objects = self.objects
+        records = [o.to_json() for o in objects]
+        if self.cfg.object_models:
+            poses = self.object_poses(objects)
+            for rec, o in zip(records, objects):
+                if o.instance_id in poses:
+                    rec["model_pose"] = poses[o.instance_id].to_json()
+        _atomic_text(d / "objects.json", json.dumps({**meta, "objects": records}, indent=1))
         _atomic_text(d / "detections.json", json.dumps({**meta, "keyframes": {str(k): v.to_json() for k, v in self.detections_by_kf.items()}}))
         write_camera(self.camera, d)
         if self.keyframes is not None:

@@ -280,3 +280,60 @@ def test_write_results(synthetic_run, tmp_path):
     assert json.loads((tmp_path / "camera.json").read_text())["width"] == 320
     s = sem.summary()
     assert s["objects"] == 5 and s["fusion_ms_per_kf"] > 0
+
+
+def _crate_model(size: np.ndarray, n: int = 6000) -> np.ndarray:
+    """Points on the six faces of a box of ``size`` (3,) metres centred at the origin (a model cloud)."""
+    rng = np.random.default_rng(5)
+    faces = []
+    for ax in range(3):
+        for s in (-1, 1):
+            p = rng.uniform(-0.5, 0.5, (n // 6, 3)) * size
+            p[:, ax] = s * size[ax] / 2
+            faces.append(p)
+    return np.vstack(faces)
+
+
+def _rotation_error_deg(R: np.ndarray, R_gt: np.ndarray) -> float:
+    """Angle between two box orientations, up to the box's 180-degree symmetries."""
+    flips = [np.diag(d) for d in ([1, 1, 1], [-1, -1, 1], [-1, 1, -1], [1, -1, -1])]
+    return min(float(np.degrees(np.arccos(np.clip((np.trace((R @ F).T @ R_gt) - 1) / 2, -1, 1)))) for F in flips)
+
+
+def test_object_pose_by_icp_to_a_model(synthetic_run, tmp_path):
+    import open3d as o3d
+
+    from maps.export import load_objects
+
+    ds, system, sem, truth, before, T_gt_est = synthetic_run
+    gt = {ob["class_name"]: ob for ob in ds.objects}
+    poses = sem.object_poses(models={c: _crate_model(gt[c]["size_m"]) for c in ("cat", "cup", "book")})
+    assert len(poses) == 3
+    for o in sem.objects:
+        if o.instance_id not in poses:
+            continue
+        T = T_gt_est @ poses[o.instance_id].T_world_model
+        ob = gt[o.class_name]
+        assert np.linalg.norm(T[:3, 3] - ob["center_world"]) < 0.06, o.class_name
+        assert _rotation_error_deg(T[:3, :3], ob["R_world_obj"]) < 5, o.class_name
+        assert poses[o.instance_id].fitness > 0.9 and poses[o.instance_id].rmse_m < 0.02
+    # Through the configuration and objects.json.
+    ply = tmp_path / "cup.ply"
+    o3d.io.write_point_cloud(str(ply), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(_crate_model(gt["cup"]["size_m"]))))
+    cfg = sem.cfg
+    try:
+        sem.cfg = cfg.model_copy(update={"object_models": {"cup": str(ply)}})
+        sem.write(tmp_path)
+    finally:
+        sem.cfg = cfg
+    recs = {r.class_: r for r in load_objects(tmp_path).objects}
+    assert recs["cup"].model_pose is not None and recs["cup"].model_pose.fitness > 0.9
+    assert recs["cat"].model_pose is None
+
+
+def test_missing_object_model_is_a_clear_error(tmp_path):
+    from maps.object_pose import load_model_points
+    from slam.errors import ExportError
+
+    with pytest.raises(ExportError, match="cup.ply: object model not found"):
+        load_model_points(tmp_path / "cup.ply")
