@@ -205,6 +205,11 @@ class MetricNetPlaceEncoder:
         device: torch device of the trunk.
     """
 
+    min_score = 0.08
+    """Score floor for loop proposals (``LoopClosingConfig.min_score`` overrides it): on the
+    synthetic loop true revisits score 0.10-0.42 and other places 0.01-0.03 (ImageNet MobileNetV2
+    features.17, 2x2)."""
+
     def __init__(
         self,
         model: MetricNet,

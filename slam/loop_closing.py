@@ -64,6 +64,8 @@ class PlaceEncoder(Protocol):
     (D,) global or (P, D) patch vectors). ``add(kf_id, descriptor)`` stores a keyframe.
     ``query(descriptor)`` scores it against every stored keyframe in one call and returns
     ``kf_ids (N,) int64`` and ``scores (N,) float`` (higher = more likely the same place).
+    An encoder may carry a ``min_score`` attribute: the score floor loop closing uses for it unless
+    ``LoopClosingConfig.min_score`` is set.
     """
 
     def encode(self, rgb: np.ndarray) -> np.ndarray: ...
@@ -117,8 +119,9 @@ class LoopClosingConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    min_score: float = 0.0
-    """Absolute floor of the place-recognition score (the encoder's own units)."""
+    min_score: float | None = None
+    """Absolute floor of the place-recognition score (the encoder's own units); None = the encoder's
+    own floor (its ``min_score`` attribute, 0 when it has none)."""
     relative_to_covisible: bool = True
     """Also require a score above the lowest score of the query's covisible keyframes (ORB-SLAM2)."""
     exclude_recent_kfs: int = Field(20, ge=1)
@@ -248,7 +251,7 @@ class LoopCloser:
         recent = ids > kf.id - cfg.exclude_recent_kfs
         near = np.nonzero(ids > kf.id - 2 * cfg.exclude_recent_kfs)[0]
         covisible = [j for j in near if self._shared_points(kf.id, int(ids[j])) >= cfg.covisible_min_shared]
-        thr = cfg.min_score
+        thr = cfg.min_score if cfg.min_score is not None else float(getattr(self.encoder, "min_score", 0.0))
         if cfg.relative_to_covisible and covisible:
             thr = max(thr, float(scores[covisible].min()))
         # The best older keyframes above it that share no map points with the query.

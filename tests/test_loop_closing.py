@@ -351,12 +351,6 @@ def test_slam_back_end_imports_no_heavy_libraries():
     assert res.returncode == 0, res.stdout + res.stderr
 
 
-METRICNET_MIN_SCORE = 0.08
-"""MetricNet (ImageNet MobileNetV2 features.17, 2x2, 240x320) scores on the synthetic room: true loops
-0.10-0.42, other old keyframes 0.01-0.03; with the default min_score 0 every one of those reaches
-geometric verification (61 rejections in a 132-frame run), with 0.08 none does."""
-
-
 def test_metricnet_encoder_closes_the_synthetic_loop():
     """MetricNet as the place encoder proposes the loop (end of the lap -> its start) that the back end verifies and closes."""
     if not GEM_WEIGHTS.is_file():
@@ -371,7 +365,12 @@ def test_metricnet_encoder_closes_the_synthetic_loop():
     system = SlamSystem(SlamConfig(), ds.camera, depth_source=DriftingDepth(n_loop, SCALE_DRIFT))
     encoder = build_metricnet_encoder(MetricNetEncoderConfig(backbone="mobilenet_v2", input_hw=(240, 320)))
     records: list[dict] = []
-    cfg = BackendConfig(pose_graph=PoseGraphConfig(mode="sim3"), loop_closing=LoopClosingConfig(min_score=METRICNET_MIN_SCORE))
+    # MetricNet's own score floor (0.08): on this room true loops score 0.10-0.42, other old keyframes
+    # 0.01-0.03; with a floor of 0 every one of those reaches geometric verification (61 rejections
+    # in a 132-frame run), with 0.08 none does.
+    assert encoder.min_score == pytest.approx(0.08)
+    cfg = BackendConfig(pose_graph=PoseGraphConfig(mode="sim3"))
+    assert cfg.loop_closing.min_score is None, "the encoder's floor applies"
     backend = Backend(cfg, system.frontend, encoder, on_record=records.append)
     system.add_keyframe_listener(backend.on_keyframe)
     gt = {}
