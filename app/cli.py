@@ -350,15 +350,23 @@ def eval_loops_cmd(
     bow: bool = typer.Option(True, "--bow/--no-bow", help="Also score the ORB bag-of-words peer (orb_bow)."),
     bow_vocabulary: Optional[Path] = typer.Option(None, "--bow-vocabulary", help="ORB vocabulary .npz (default: trained on other images, cached)."),
 ) -> None:
-    """Loop detection PR curve, AP and max recall at 100 % precision for every MetricNet variant and the ORB BoW peer."""
-    import json
+    """Loop detection PR curve, AP and max recall at 100 % precision for every MetricNet variant, GeM and the ORB BoW peer."""
+    from nets.eval_loops import ALL_VARIANTS, BOW_VARIANT, GEM_VARIANT, eval_loops
 
-    from nets.eval_loops import ALL_VARIANTS, BOW_VARIANT, eval_loops
-
-    variants = (*ALL_VARIANTS, BOW_VARIANT) if bow else ALL_VARIANTS
+    variants = (*ALL_VARIANTS, GEM_VARIANT, BOW_VARIANT) if bow else (*ALL_VARIANTS, GEM_VARIANT)
     rep = eval_loops(dataset_dir, variants, backbone=backbone, layer=layer, out_dir=out_dir, min_gap=min_gap,
                      checkpoint=str(checkpoint) if checkpoint else None, bow_vocabulary=bow_vocabulary)
-    typer.echo(json.dumps(rep, indent=1, default=str)[:4000])
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"loop detection: {dataset_dir} ({rep['n_candidates']} pairs with i - j > {min_gap}, "
+                        f"{rep['n_positives']} loops); MetricNet trunk {rep['trunk']}")
+    for col in ("variant", "AP", "max recall @ 100 % P"):
+        table.add_column(col)
+    for name, r in rep["variants"].items():
+        table.add_row(name, f"{r['ap']:.3f}", f"{r['max_recall_at_p100']:.3f}")
+    Console().print(table)
+    typer.echo(f"PR curves and report: {out_dir}")
 
 
 @app.command("eval-depth")

@@ -31,6 +31,8 @@ logger = logging.getLogger(__name__)
 ALL_VARIANTS = ("metricnet", "metricnet_3x3", "omega", "alpha", "pairwise", "cosine", "euclidean", "ave_simi")
 BOW_VARIANT = "orb_bow"
 """The classical peer (``slam.bow``: ORB bag of words, TF-IDF, DBoW2 L1 score) in the same harness."""
+GEM_VARIANT = "gem"
+"""The SLAM run's default loop proposer (``nets.place_gem``: ImageNet MobileNetV2, GeM pooling, cosine)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -168,6 +170,10 @@ def eval_loops(
         results[BOW_VARIANT] = _variant_result(scores[mask], labels)
         logger.info("%s: AP %.4f, max recall@100%%P %.4f", BOW_VARIANT, results[BOW_VARIANT]["ap"], results[BOW_VARIANT]["max_recall_at_p100"])
         variants = [v for v in variants if v != BOW_VARIANT]
+    if GEM_VARIANT in variants:
+        results[GEM_VARIANT] = _variant_result(_gem_scores(rgbs)[mask], labels)
+        logger.info("%s: AP %.4f, max recall@100%%P %.4f", GEM_VARIANT, results[GEM_VARIANT]["ap"], results[GEM_VARIANT]["max_recall_at_p100"])
+        variants = [v for v in variants if v != GEM_VARIANT]
 
     torch.manual_seed(0)  # a random-init trunk is the same one on every call
     if checkpoint is not None:
@@ -214,6 +220,15 @@ def _variant_result(scores: np.ndarray, labels: np.ndarray) -> dict:
         "max_recall_at_p100": max_recall_at_full_precision(scores, labels),
         "pr": {k: v.tolist() for k, v in curve.items()},
     }
+
+
+def _gem_scores(rgbs: Sequence[np.ndarray]) -> np.ndarray:
+    """(N, N) cosine scores of the GeM place encoder's unit descriptors."""
+    from nets.place_gem import GemPlaceEncoder
+
+    enc = GemPlaceEncoder()
+    D = np.stack([enc.encode(rgb) for rgb in rgbs]).astype(np.float64)
+    return D @ D.T
 
 
 def _bow_scores(rgbs: Sequence[np.ndarray], vocabulary: str | Path | None) -> tuple[np.ndarray, dict]:
