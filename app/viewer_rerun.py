@@ -21,6 +21,8 @@ Entity tree (timelines ``frame`` = dataset frame index, ``time`` = frame timesta
 - ``world/camera/detections``    Boxes2D of the detector (keyframes only), class ids + "name score"
 - ``world/camera/gt_boxes``      Boxes2D of the dataset's own annotations when it has them (synthetic)
 - ``world/camera/depth``         DepthImage, millimetres (what tracking used: sensor, stereo or network)
+- ``keyframe/image``, ``keyframe/detections``  the last keyframe's image and detections, kept on screen
+                                 until the next keyframe (the camera's boxes show on keyframes only)
 - ``world/keyframes/<id>``       Transform3D T_world_kf + LineStrips3D frustum in the keyframe frame
 - ``world/trajectory/estimated`` LineStrips3D of every frame so far, following keyframe corrections
 - ``world/trajectory/gt``        LineStrips3D of the ground truth (static)
@@ -202,8 +204,9 @@ def _quat_xyzw(R: np.ndarray) -> np.ndarray:
 
 
 def default_blueprint(has_gt: bool = True) -> rrb.Blueprint:
-    """The layout: the 3D map and the camera (image, keypoints, boxes) side by side on top; depth and
-    the plots (tracking, running ATE, ms per module, map size, loops) in a strip under them."""
+    """The layout: the 3D map and the camera (image, keypoints, boxes) side by side on top; under them
+    the last keyframe with its detections (a tab away: depth) and the plots (tracking, running ATE,
+    ms per module, map size, loops)."""
     plots: list = [rrb.TimeSeriesView(origin="plots/tracking", name="inliers / matches")]
     if has_gt:
         plots.append(rrb.TimeSeriesView(origin="plots/error", name="running ATE SE(3) (m)"))
@@ -227,7 +230,10 @@ def default_blueprint(has_gt: bool = True) -> rrb.Blueprint:
                 column_shares=[1, 1],
             ),
             rrb.Horizontal(
-                rrb.Spatial2DView(origin="world/camera", name="depth (m)", contents=["+ $origin/depth"]),
+                rrb.Tabs(
+                    rrb.Spatial2DView(origin="keyframe", name="last keyframe: detections", contents=["+ $origin/**"]),
+                    rrb.Spatial2DView(origin="world/camera", name="depth (m)", contents=["+ $origin/depth"]),
+                ),
                 *plots,
             ),
             row_shares=[13, 7],
@@ -285,6 +291,7 @@ class RerunViewer:
         self._poses = np.zeros((0, 4, 4))
         self._n_poses = 0
         self._det_logged = False
+        self._last_rgb: np.ndarray | None = None
         self._viewer_ms = 0.0
         self._warned: set[str] = set()
         self._last_state = None
@@ -502,14 +509,18 @@ class RerunViewer:
         h, w = img.shape[:2]
         return cv2.resize(img, (round(w * self._scale), round(h * self._scale)), interpolation=interpolation)
 
+    def _image(self, rgb: np.ndarray):
+        """The archetype for a downscaled RGB image: JPEG-encoded when ``jpeg_quality`` is set."""
+        if self.cfg.jpeg_quality:
+            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
+            return rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg")
+        return rr.Image(rgb)
+
     def _log_images(self, frame, result, depth_m: np.ndarray | None) -> None:
         rec, s = self.rec, self._scale
         rgb = self._resize(frame.rgb, cv2.INTER_AREA)
-        if self.cfg.jpeg_quality:
-            ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, self.cfg.jpeg_quality])
-            rec.log("world/camera/image", rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
-        else:
-            rec.log("world/camera/image", rr.Image(rgb))
+        self._last_rgb = rgb
+        rec.log("world/camera/image", self._image(rgb))
         uv = np.asarray(result.keypoints_uv, np.float32).reshape(-1, 2)
         tracked = np.asarray(result.tracked, bool).reshape(-1)
         colors = np.where(tracked[:, None], _TRACKED_RGB, _UNTRACKED_RGB)
@@ -543,9 +554,14 @@ class RerunViewer:
         ids = [self.classes.id(n) for n in names]
         self._log_classes()
         labels = names if scores is None else [f"{n} {p:.2f}" for n, p in zip(names, scores)]
-        self.rec.log("world/camera/detections", rr.Boxes2D(array=boxes * self._scale, array_format=rr.Box2DFormat.XYXY, labels=labels,
-                                                           class_ids=ids, radii=rr.Radius.ui_points(2.0), draw_order=40.0))
+        boxes2d = rr.Boxes2D(array=boxes * self._scale, array_format=rr.Box2DFormat.XYXY, labels=labels,
+                             class_ids=ids, radii=rr.Radius.ui_points(2.0), draw_order=40.0)
+        self.rec.log("world/camera/detections", boxes2d)
         self._det_logged = True
+        # The last keyframe with its detections stays on screen until the next keyframe.
+        if self._last_rgb is not None:
+            self.rec.log("keyframe/image", self._image(self._last_rgb))
+        self.rec.log("keyframe/detections", boxes2d)
 
     def _append_pose(self, T: np.ndarray) -> None:
         if self._n_poses == len(self._poses):

@@ -116,6 +116,11 @@ def test_semantic_map_in_the_recording(recorded_run):
     kf_frame = {kf.id: kf.frame_index for kf in p.system.keyframes}
     det_rows = {r["frame"]: r for r in with_component(rows["/world/camera/detections"], "Boxes2D:half_sizes")}
     assert set(det_rows) == {kf_frame[k] for k in sem.detections_by_kf}
+    # The last keyframe's image and boxes persist in their own view (never cleared between keyframes).
+    kf_det = {r["frame"] for r in with_component(rows["/keyframe/detections"], "Boxes2D:half_sizes")}
+    assert kf_det == set(det_rows)
+    assert {r["frame"] for r in rows["/keyframe/image"]} == kf_det
+    assert not any("Clear:is_recursive" in r for r in rows["/keyframe/detections"])
     for k, d in sem.detections_by_kf.items():
         names = [d.class_names[c] for c, p_ in zip(d.class_ids, d.scores) if p_ >= recorded_run.viewer.cfg.min_detection_score]
         got = det_rows[kf_frame[k]]["Boxes2D:labels"].values.to_pylist() if len(d) else []
