@@ -57,7 +57,8 @@ class ObjectsConfig(BaseModel):
     """World direction of "up" when known: boxes rotate about it only (yaw)."""
     upright_from_cameras: bool = True
     """Without ``upright_axis``, take "up" as the mean of the keyframes' camera up axes (-y) when they
-    agree (cameras held upright, heading varying); otherwise boxes follow the points' principal axes."""
+    agree (cameras held upright), refined to the floor plane's normal when a floor is found below
+    the cameras (``estimate_floor``); otherwise boxes follow the points' principal axes."""
     support_completion: bool = True
     """Extend bottom-cut objects down to the supporting surface below them (see the module docstring)."""
     support_max_gap_m: float = Field(1.0, gt=0)
@@ -152,19 +153,53 @@ def oriented_box(xyz: np.ndarray, quantile: float = 0.0, up: np.ndarray | None =
     return mean + R @ ((lo + hi) / 2), hi - lo, R
 
 
-def estimate_floor(heights: np.ndarray, camera_heights: np.ndarray, min_points: int = 50, bin_m: float = 0.03) -> float | None:
-    """Height of the floor (or road): the densest ``bin_m`` level of background points below every
-    camera, or None with fewer than ``min_points`` there. heights, camera_heights: (N,), (K,) along up."""
+def estimate_floor(xyz: np.ndarray, up: np.ndarray, camera_heights: np.ndarray, max_tilt_deg: float = 25.0,
+                   inlier_m: float = 0.03, min_points: int = 50, iterations: int = 200,
+                   seed: int = 0) -> tuple[np.ndarray, float] | None:
+    """The floor (or road) plane among background points: RANSAC over the points below every camera
+    (along the prior ``up``), planes within ``max_tilt_deg`` of it, then a least-squares refit.
+
+    xyz: (N, 3) float64 world points labelled background. up: (3,) unit prior (the cameras' mean up,
+    which a camera pitched down on a straight path tilts). camera_heights: (K,) keyframe centres
+    along ``up``. Returns (normal (3,) unit, pointing like ``up``; height = normal . x on the plane),
+    or None when fewer than ``min_points`` support a plane.
+    """
     if len(camera_heights) == 0:
         return None
-    h = heights[heights < np.min(camera_heights) - 0.2]
-    if len(h) < min_points:
+    up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    pts = xyz[xyz @ up < np.min(camera_heights) - 0.2]
+    if len(pts) < min_points:
         return None
-    bins = np.floor(h / bin_m).astype(np.int64)
-    ids, counts = np.unique(bins, return_counts=True)
-    if counts.max() < min_points:
+    rng = np.random.default_rng(seed)
+    cos_tilt = np.cos(np.radians(max_tilt_deg))
+    full = pts
+    if len(pts) > 5000:  # hypotheses are scored on a sample; the refit uses every point
+        pts = pts[rng.choice(len(pts), 5000, replace=False)]
+    best, best_n = None, 0
+    for _ in range(iterations):
+        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
+        n = np.cross(b - a, c - a)
+        norm = np.linalg.norm(n)
+        if norm < 1e-9:
+            continue
+        n /= norm
+        if n @ up < 0:
+            n = -n
+        if n @ up < cos_tilt:
+            continue
+        inl = np.abs((pts - a) @ n) < inlier_m
+        k = int(inl.sum())
+        if k > best_n:
+            best, best_n = inl, k
+    if best is None or best_n < min_points * len(pts) / len(full):
         return None
-    return float(np.median(h[bins == ids[np.argmax(counts)]]))
+    a = pts[best].mean(axis=0)
+    n0 = np.linalg.svd(pts[best] - a, full_matrices=False)[2][-1]
+    q = full[np.abs((full - a) @ n0) < inlier_m]
+    centroid = q.mean(axis=0)
+    n = np.linalg.svd(q - centroid, full_matrices=False)[2][-1]
+    n = n if n @ up > 0 else -n
+    return n, float(n @ centroid)
 
 
 def estimate_up(R_world_cams: np.ndarray, min_agreement: float = 0.8) -> np.ndarray | None:

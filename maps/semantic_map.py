@@ -269,10 +269,13 @@ class SemanticMap:
             self._dirty = False
         usable = self._usable()
         background = xyz[usable & (self.point_labels == 0)]
-        up = self.up_axis()
-        floor = None
+        up, floor = self.up_axis(), None
         if up is not None and self.keyframes:
-            floor = estimate_floor(background @ up, np.array([kf.T_world_cam[:3, 3] for kf in self.keyframes]) @ up)
+            plane = estimate_floor(background, up, np.array([kf.T_world_cam[:3, 3] for kf in self.keyframes]) @ up)
+            if plane is not None:
+                floor = plane[1]
+                if self.cfg.objects.upright_axis is None:
+                    up = plane[0]  # the floor's normal corrects the cameras' mean up (tilted by a pitched camera)
         return self._objects.instances(xyz, self._probs_of, self._det_info, up, background, floor)
 
     def up_axis(self) -> np.ndarray | None:

@@ -163,8 +163,9 @@ def test_support_completion_extends_bottom_cut_boxes_to_the_floor():
     floor = np.column_stack([rng.uniform(-1, 1, 400), rng.uniform(-1, 1, 400), rng.normal(0, 0.005, 400)])
     floor = floor[(np.abs(floor[:, 0]) > 0.45) | (np.abs(floor[:, 1]) > 0.35)]
     up = np.array([0, 0, 1.0])
-    assert estimate_floor(floor[:, 2], np.array([1.4, 1.5])) == pytest.approx(0, abs=0.01)
-    assert estimate_floor(floor[:, 2], np.array([-0.1])) is None, "the floor lies below the cameras"
+    n, h = estimate_floor(np.vstack([floor, top]), up, np.array([1.4, 1.5]))
+    assert np.allclose(n, up, atol=0.01) and h == pytest.approx(0, abs=0.01)
+    assert estimate_floor(floor, up, np.array([-0.1])) is None, "the floor lies below the cameras"
     om = ObjectMap(ObjectsConfig(min_points=10, min_keyframes=1))
     om.recluster(top, np.ones(300, np.int64), ["background", "cup"], np.ones(300, bool),
                  np.arange(300), np.zeros(300, np.int64), np.array([1]), np.array([0]))
@@ -182,6 +183,21 @@ def test_support_completion_extends_bottom_cut_boxes_to_the_floor():
     assert boxes(True, False, far).support_extension_m == 0, "no surface under the footprint"
     assert boxes(True, False, far, floor_h=0.0).support_extension_m == pytest.approx(0.55, abs=0.02), "the map's floor"
     assert boxes(True, False, far, floor_h=-2.0).support_extension_m == 0, "floor beyond support_max_gap_m"
+
+
+def test_floor_plane_corrects_a_tilted_camera_up():
+    """Cameras pitched 20 deg down along a straight path: their mean up is tilted; the floor is not."""
+    rng = np.random.default_rng(6)
+    floor = np.column_stack([rng.uniform(-3, 3, 2000), rng.uniform(0, 8, 2000), rng.normal(0, 0.005, 2000)])
+    wall = np.column_stack([rng.uniform(-3, 3, 1000), np.full(1000, 8.0), rng.uniform(0, 3, 1000)])
+    pitch = np.radians(-20)
+    fwd = np.array([0, np.cos(pitch), np.sin(pitch)])
+    right = np.array([1.0, 0, 0])
+    R = np.stack([right, np.cross(fwd, right), fwd], axis=1)
+    up0 = estimate_up(np.array([R] * 10))
+    assert np.degrees(np.arccos(up0 @ [0, 0, 1])) == pytest.approx(20, abs=0.5)
+    n, h = estimate_floor(np.vstack([floor, wall]), up0, np.full(10, 1.4))
+    assert np.degrees(np.arccos(np.clip(n @ [0, 0, 1], -1, 1))) < 0.5 and h == pytest.approx(0, abs=0.01)
 
 
 def test_border_sliver_gives_no_evidence():
