@@ -182,6 +182,7 @@ class Pipeline:
                 result, depth = self.system.process(frame)
                 self.backend.add_frame(result)
                 kfs = self.system.keyframes
+                t_out = time.perf_counter()
                 if result.keyframe_id is not None:
                     writer.keyframe(kfs[result.keyframe_id])
                     if result.keyframe_id % cfg.output.map_every_n_keyframes == 0:
@@ -189,9 +190,10 @@ class Pipeline:
                         if self.semantic is not None:
                             self.semantic.write(writer.dir)
                 self.trajectory.append((i, result.timestamp_s, result.T_world_cam))
+                t_out = (time.perf_counter() - t_out) * 1000.0
                 total = (time.perf_counter() - t0) * 1000.0
                 writer.frame(result, total)
-                for k, v in {"load": t_load, **result.timings_ms, "total": total}.items():
+                for k, v in {"load": t_load, **result.timings_ms, "output": t_out, "total": total}.items():
                     totals[k] = totals.get(k, 0.0) + v
                 summary.n_frames += 1
                 summary.n_lost += result.state == "LOST"

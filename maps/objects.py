@@ -293,7 +293,6 @@ class ObjectMap:
         one object split by an untextured stretch). det_sets(points) -> {detection id: keyframe id}."""
         cfg = self.cfg
         r, groups = cfg.cluster_radius_m, sorted(groups, key=len, reverse=True)
-        dets = [det_sets(g) for g in groups]
         parent = list(range(len(groups)))
 
         def find(i: int) -> int:
@@ -302,20 +301,33 @@ class ObjectMap:
                 i = parent[i]
             return i
 
+        dets: dict[int, dict[int, int]] = {}
+
+        def det_of(i: int) -> dict[int, int]:
+            if i not in dets:
+                dets[i] = det_sets(groups[i])
+            return dets[i]
+
         reach = max(r, cfg.merge_gap_m)
-        lo = [xyz[g].min(axis=0) - reach for g in groups]
-        hi = [xyz[g].max(axis=0) + reach for g in groups]
+        if not groups:
+            return []
+        lo = np.array([xyz[g].min(axis=0) for g in groups]) - reach
+        hi = np.array([xyz[g].max(axis=0) for g in groups]) + reach
         trees: dict[int, cKDTree] = {}
         for i in range(len(groups)):
-            for j in range(i + 1, len(groups)):
-                if np.any(lo[i] > hi[j]) or np.any(lo[j] > hi[i]) or find(i) == find(j):
+            # Candidates: later groups whose inflated bounding boxes overlap this one's (one vector test).
+            near = np.all(lo[i] <= hi[i + 1:], axis=1) & np.all(lo[i + 1:] <= hi[i], axis=1)
+            for j in (i + 1 + np.nonzero(near)[0]).tolist():
+                if find(i) == find(j):
                     continue
                 tree = trees.setdefault(i, cKDTree(xyz[groups[i]]))
                 dist, _ = tree.query(xyz[groups[j]], distance_upper_bound=reach)
-                shared_kfs = {dets[i][d] for d in dets[i].keys() & dets[j].keys()}
-                if (np.mean(dist <= r) >= cfg.merge_fraction
-                        or (len(shared_kfs) >= cfg.merge_shared_keyframes and np.isfinite(dist).any())):
+                if np.mean(dist <= r) >= cfg.merge_fraction:
                     parent[find(j)] = find(i)
+                elif np.isfinite(dist).any():
+                    di, dj = det_of(i), det_of(j)
+                    if len({di[d] for d in di.keys() & dj.keys()}) >= cfg.merge_shared_keyframes:
+                        parent[find(j)] = find(i)
         merged: dict[int, list[np.ndarray]] = {}
         for i, g in enumerate(groups):
             merged.setdefault(find(i), []).append(g)
