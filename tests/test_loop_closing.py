@@ -351,24 +351,13 @@ def test_slam_back_end_imports_no_heavy_libraries():
     assert res.returncode == 0, res.stdout + res.stderr
 
 
-def test_metricnet_encoder_closes_the_synthetic_loop():
-    """MetricNet as the place encoder proposes the loop (end of the lap -> its start) that the back end verifies and closes."""
-    if not GEM_WEIGHTS.is_file():
-        pytest.skip(f"ImageNet MobileNetV2 weights not found at {GEM_WEIGHTS}")
-    import torch
-
-    from nets.place_db import MetricNetEncoderConfig, build_metricnet_encoder
-
-    torch.set_num_threads(1)
-    n_loop = 60  # half the frames of the GeM run: twice the step, still tracked
+def _closes_the_drifting_loop(encoder, name: str, n_loop: int = 60) -> list[dict]:
+    """Run the synthetic lap (``n_loop`` frames, 320x240, drifting depth) and N_EXTRA frames past its
+    start with ``encoder`` proposing loops; assert the first accepted loop joins the lap's end to its
+    start, recovers the depth drift as Sim(3) scale and lowers the keyframe ATE. Returns the records."""
     ds = build_dataset("synthetic", None, n_frames=n_loop, trajectory="loop", depth_noise_m=0.01, width=320, height=240)
     system = SlamSystem(SlamConfig(), ds.camera, depth_source=DriftingDepth(n_loop, SCALE_DRIFT))
-    encoder = build_metricnet_encoder(MetricNetEncoderConfig(backbone="mobilenet_v2", input_hw=(240, 320)))
     records: list[dict] = []
-    # MetricNet's own score floor (0.08): on this room true loops score 0.10-0.42, other old keyframes
-    # 0.01-0.03; with a floor of 0 every one of those reaches geometric verification (61 rejections
-    # in a 132-frame run), with 0.08 none does.
-    assert encoder.min_score == pytest.approx(0.08)
     cfg = BackendConfig(pose_graph=PoseGraphConfig(mode="sim3"))
     assert cfg.loop_closing.min_score is None, "the encoder's floor applies"
     backend = Backend(cfg, system.frontend, encoder, on_record=records.append)
@@ -382,17 +371,45 @@ def test_metricnet_encoder_closes_the_synthetic_loop():
         backend.add_frame(result)
     n_kf = len(system.keyframes)
     accepted = [row for row in records if row["status"] == "accepted"]
-    assert accepted, f"MetricNet closed no loop: {loop_summary(records)}"
+    assert accepted, f"{name} closed no loop: {loop_summary(records)}"
     first = accepted[0]
-    print(f"\nMetricNet loop: kf {first['query_kf']} -> kf {first['match_kf']} of {n_kf}, score {first['score']:.3f}, "
+    print(f"\n{name} loop: kf {first['query_kf']} -> kf {first['match_kf']} of {n_kf}, score {first['score']:.3f}, "
           f"{first['n_inliers']} inliers, scale {first['scale']:.3f}; {loop_summary(records)}")
     assert first["query_kf"] >= n_kf - 12 and first["match_kf"] <= 4
     assert first["n_inliers"] >= 40 and first["scale"] == pytest.approx(1.0 + SCALE_DRIFT, abs=0.1)
-    # The threshold keeps wrong places out of verification.
-    assert not [row for row in records if row["reason"] in ("few_ransac_inliers", "ransac_failed", "few_matches")]
     fi, T_tracked = backend.keyframe_poses(tracked=True)
     _, T_closed = backend.keyframe_poses()
     G = np.array([gt[i] for i in fi])
     before, after = ate(T_tracked, G, "sim3")["rmse"], ate(T_closed, G, "sim3")["rmse"]
     print(f"keyframe ATE sim3: {before:.4f} -> {after:.4f} m")
     assert after < 0.6 * before
+    return records
+
+
+def test_metricnet_encoder_closes_the_synthetic_loop():
+    """MetricNet as the place encoder proposes the loop (end of the lap -> its start) that the back end verifies and closes."""
+    if not GEM_WEIGHTS.is_file():
+        pytest.skip(f"ImageNet MobileNetV2 weights not found at {GEM_WEIGHTS}")
+    import torch
+
+    from nets.place_db import MetricNetEncoderConfig, build_metricnet_encoder
+
+    torch.set_num_threads(1)
+    encoder = build_metricnet_encoder(MetricNetEncoderConfig(backbone="mobilenet_v2", input_hw=(240, 320)))
+    # MetricNet's own score floor (0.08): on this room true loops score 0.10-0.42, other old keyframes
+    # 0.01-0.03; with a floor of 0 every one of those reaches geometric verification (61 rejections
+    # in a 132-frame run), with 0.08 none does.
+    assert encoder.min_score == pytest.approx(0.08)
+    records = _closes_the_drifting_loop(encoder, "MetricNet")
+    # The threshold keeps wrong places out of verification.
+    assert not [row for row in records if row["reason"] in ("few_ransac_inliers", "ransac_failed", "few_matches")]
+
+
+def test_orb_bow_encoder_closes_the_synthetic_loop():
+    """The classical peer inside SLAM: an ORB bag of words, its vocabulary learnt on another room
+    (other textures: seed 7), proposes the loop that the back end verifies and closes."""
+    from slam.bow import OrbBowPlaceEncoder, train_vocabulary
+
+    other = build_dataset("synthetic", None, n_frames=24, trajectory="loop", seed=7, width=320, height=240)
+    voc = train_vocabulary([other[i].rgb for i in range(len(other))], k=8, levels=3)
+    _closes_the_drifting_loop(OrbBowPlaceEncoder(voc), "ORB BoW")
