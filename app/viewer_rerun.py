@@ -291,7 +291,7 @@ class RerunViewer:
         self._poses = np.zeros((0, 4, 4))
         self._n_poses = 0
         self._det_logged = False
-        self._last_rgb: np.ndarray | None = None
+        self._last_image = None  # the camera image archetype last logged (reused for the keyframe view)
         self._viewer_ms = 0.0
         self._warned: set[str] = set()
         self._last_state = None
@@ -519,8 +519,8 @@ class RerunViewer:
     def _log_images(self, frame, result, depth_m: np.ndarray | None) -> None:
         rec, s = self.rec, self._scale
         rgb = self._resize(frame.rgb, cv2.INTER_AREA)
-        self._last_rgb = rgb
-        rec.log("world/camera/image", self._image(rgb))
+        self._last_image = self._image(rgb)
+        rec.log("world/camera/image", self._last_image)
         uv = np.asarray(result.keypoints_uv, np.float32).reshape(-1, 2)
         tracked = np.asarray(result.tracked, bool).reshape(-1)
         colors = np.where(tracked[:, None], _TRACKED_RGB, _UNTRACKED_RGB)
@@ -559,8 +559,8 @@ class RerunViewer:
         self.rec.log("world/camera/detections", boxes2d)
         self._det_logged = True
         # The last keyframe with its detections stays on screen until the next keyframe.
-        if self._last_rgb is not None:
-            self.rec.log("keyframe/image", self._image(self._last_rgb))
+        if self._last_image is not None:
+            self.rec.log("keyframe/image", self._last_image)  # the same encoded image, logged once more
         self.rec.log("keyframe/detections", boxes2d)
 
     def _append_pose(self, T: np.ndarray) -> None:

@@ -114,12 +114,12 @@ class ObjectInstance:
         }
 
 
-def _detection_sets(obs_point: np.ndarray, obs_det: np.ndarray, det_of_class: np.ndarray, det_kf: np.ndarray | None = None):
+def _detection_sets(obs_point: np.ndarray, obs_det: np.ndarray, det_of_class: np.ndarray, det_kf: np.ndarray):
     """det_sets(points) -> {detection id: keyframe id} of the class's detections whose gate the points passed."""
     def det_sets(group: np.ndarray) -> dict[int, int]:
         d = obs_det[np.isin(obs_point, group)]
         d = np.unique(d[det_of_class[d]])
-        return {int(k): int(det_kf[k]) if det_kf is not None else int(k) for k in d}
+        return {int(k): int(det_kf[k]) for k in d}
     return det_sets
 
 
@@ -247,12 +247,6 @@ class ObjectMap:
         det_label, det_kf: (D,) int64 label index and keyframe id of each detection.
         """
         cfg = self.cfg
-
-        def n_keyframes(group: np.ndarray, c: int) -> int:
-            sel = np.isin(obs_point, group)
-            d = obs_det[sel]
-            return len(np.unique(det_kf[d[det_label[d] == c]]))
-
         old = self.point_instance(len(xyz))
         new_members: dict[int, np.ndarray] = {}
         new_class: dict[int, str] = {}
@@ -261,9 +255,9 @@ class ObjectMap:
             if len(pts) < cfg.min_points:
                 continue
             comps = self._components(xyz[pts], pts, obs_point, obs_det, det_label == c)
-            groups = self._merge_overlapping([pts[comps == k] for k in np.unique(comps)], xyz,
-                                             _detection_sets(obs_point, obs_det, det_label == c, det_kf))
-            groups = [g for g in groups if len(g) >= cfg.min_points and n_keyframes(g, c) >= cfg.min_keyframes]
+            det_sets = _detection_sets(obs_point, obs_det, det_label == c, det_kf)
+            groups = self._merge_overlapping([pts[comps == k] for k in np.unique(comps)], xyz, det_sets)
+            groups = [g for g in groups if len(g) >= cfg.min_points and len(set(det_sets(g).values())) >= cfg.min_keyframes]
             for g in sorted(groups, key=len, reverse=True):
                 k = self._inherit_id(g, old, new_members, label_names[c])
                 new_members[k] = g
@@ -379,7 +373,7 @@ class ObjectMap:
 
     def _complete_to_support(self, center: np.ndarray, size: np.ndarray, R: np.ndarray, background: np.ndarray,
                              floor_height: float | None = None) -> tuple[np.ndarray, np.ndarray, float]:
-        """Extend an upright box (R[:, 2] = up) down to the highest supporting surface below it.
+        """Extend an upright box (R[:, 2] = up) down to the supporting surface below it.
 
         The surface is the densest 3 cm height bin of the background points under the footprint (plus
         a margin), between the box bottom and ``support_max_gap_m`` below; it needs

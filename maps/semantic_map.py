@@ -181,12 +181,13 @@ class SemanticMap:
             box, lab, s = dets.boxes_xyxy[j].astype(np.float64), int(labels[j]), float(dets.scores[j])
             inside = _inside(uv, box, None if dets.masks is None else dets.masks[j])
             in_box_any |= inside
-            if _border_sliver(box, self.camera, cfg.min_cut_width):
+            cut = _border_cut(box, self.camera)
+            if _border_sliver(box, cut, self.camera.width, cfg.min_cut_width):
                 continue
             z0 = _dominant_depth(all_uv, all_z, box, cfg.depth_kde_rel, cfg.min_box_points)
             if z0 is None or not inside.any():
                 continue
-            half = max(cfg.depth_band_rel * z0, cfg.depth_band_extent * _size_px(box, self.camera) * z0 / self.camera.fx)
+            half = max(cfg.depth_band_rel * z0, cfg.depth_band_extent * _size_px(box, cut) * z0 / self.camera.fx)
             gate = inside & (z > 0) & (np.abs(z - z0) <= half)
             rejected |= inside & ~gate
             idx = np.nonzero(gate)[0]
@@ -199,8 +200,7 @@ class SemanticMap:
             self._det_kf.append(kf.id)
             self._det_label.append(lab)
             self._det_score.append(s)
-            _, _, top, bottom = _border_cut(box, self.camera)
-            self._det_cut.append((bottom, top))
+            self._det_cut.append((cut[3], cut[2]))
             self._obs_point.append(pid[idx])
             self._obs_det.append(np.full(len(idx), uid, np.int64))
         self.n_in_box[pid[in_box_any]] += 1
@@ -261,14 +261,9 @@ class SemanticMap:
         """Current object instances, boxes from the current point positions."""
         if self.map_points is None:
             return []
+        self._recluster()
         xyz = self.map_points.xyz[: len(self._evidence)]
-        if self._dirty:
-            obs_p, obs_d = self._obs_arrays()
-            self._objects.recluster(xyz, self.point_labels, self.label_names, self._usable(), obs_p, obs_d,
-                                    np.asarray(self._det_label, np.int64), np.asarray(self._det_kf, np.int64))
-            self._dirty = False
-        usable = self._usable()
-        background = xyz[usable & (self.point_labels == 0)]
+        background = xyz[self._usable() & (self.point_labels == 0)]
         up, floor = self.up_axis(), None
         if up is not None and self.keyframes:
             plane = estimate_floor(background, up, np.array([kf.T_world_cam[:3, 3] for kf in self.keyframes]) @ up)
@@ -277,6 +272,15 @@ class SemanticMap:
                 if self.cfg.objects.upright_axis is None:
                     up = plane[0]  # the floor's normal corrects the cameras' mean up (tilted by a pitched camera)
         return self._objects.instances(xyz, self._probs_of, self._det_info, up, background, floor)
+
+    def _recluster(self) -> None:
+        """Redo the instance clustering when labels or point positions changed since the last one."""
+        if self._dirty and self.map_points is not None:
+            obs_p, obs_d = self._obs_arrays()
+            self._objects.recluster(self.map_points.xyz[: len(self._evidence)], self.point_labels, self.label_names,
+                                    self._usable(), obs_p, obs_d,
+                                    np.asarray(self._det_label, np.int64), np.asarray(self._det_kf, np.int64))
+            self._dirty = False
 
     def up_axis(self) -> np.ndarray | None:
         """World up (3,) for upright boxes: configured, else estimated from the keyframes' cameras, else None."""
@@ -289,8 +293,12 @@ class SemanticMap:
 
     def point_instances(self) -> np.ndarray:
         """(M,) int64 instance id of every map point, -1 for none."""
-        _ = self.objects
+        self._recluster()
         return self._objects.point_instance(len(self._evidence))
+
+    def _n_objects(self) -> int:
+        self._recluster()
+        return len(self._objects.instance_ids) if self.map_points is not None else 0
 
     def _probs_of(self, pts: np.ndarray, name: str) -> np.ndarray:
         return self.class_probabilities(pts)[:, self._label_of[name]]
@@ -333,7 +341,7 @@ class SemanticMap:
             "keyframes": len(self.detections_by_kf),
             "detections": int(sum(len(d) for d in self.detections_by_kf.values())),
             "labelled_points": per_class,
-            "objects": len(self.objects),
+            "objects": self._n_objects(),
             "detect_ms_per_kf": float(np.mean(t["detect"])) if t["detect"] else 0.0,
             "fusion_ms_per_kf": float(np.mean(t["fusion"])) if t["fusion"] else 0.0,
         }
@@ -414,11 +422,11 @@ def _border_cut(box: np.ndarray, camera: Camera, margin: float = 0.02) -> tuple[
             bool(box[1] <= my), bool(box[3] >= camera.height - 1 - my))
 
 
-def _size_px(box: np.ndarray, camera: Camera) -> float:
-    """The object's size in pixels implied by ``box`` (xyxy): its short side, or, when the image
-    border cuts one dimension (a crate cut by the lower border), the other one."""
+def _size_px(box: np.ndarray, cut: tuple[bool, bool, bool, bool]) -> float:
+    """The object's size in pixels implied by ``box`` (xyxy) with border cuts ``cut`` (``_border_cut``):
+    its short side, or, when the border cuts one dimension (a crate cut by the lower border), the other one."""
     w, h = box[2] - box[0], box[3] - box[1]
-    left, right, top, bottom = _border_cut(box, camera)
+    left, right, top, bottom = cut
     cut_x, cut_y = left or right, top or bottom
     if cut_y and not cut_x:
         return float(w)
@@ -427,11 +435,10 @@ def _size_px(box: np.ndarray, camera: Camera) -> float:
     return float(min(w, h) if not cut_x else max(w, h))
 
 
-def _border_sliver(box: np.ndarray, camera: Camera, min_width: float) -> bool:
-    """True when ``box`` (xyxy pixels) reaches the left or right image border and is narrower than
-    ``min_width`` of the image width."""
-    left, right, _, _ = _border_cut(box, camera)
-    return bool((left or right) and box[2] - box[0] < min_width * camera.width)
+def _border_sliver(box: np.ndarray, cut: tuple[bool, bool, bool, bool], width: int, min_width: float) -> bool:
+    """True when ``box`` (xyxy pixels, border cuts ``cut``) reaches the left or right image border and
+    is narrower than ``min_width`` of the image ``width``."""
+    return bool((cut[0] or cut[1]) and box[2] - box[0] < min_width * width)
 
 
 def _centrality(uv: np.ndarray, box: np.ndarray, edge_weight: float) -> np.ndarray:
