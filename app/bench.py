@@ -12,9 +12,10 @@ from rich.table import Table
 
 from slam.baseline import FrameToFrameOdometry
 from slam.datasets import build_dataset
-from slam.depth import DepthConfig, build_depth_source
+from slam.depth import DepthConfig, SensorDepth, build_depth_source
 from slam.features import extract_features
 from slam.frontend import Frontend, FrontendConfig
+from slam.geometry import inv_se3
 from slam.metrics import evaluate, rpe_percent_over_distance
 
 TRACKING_PARTS = ("features", "matching", "pnp", "refine")
@@ -70,28 +71,38 @@ def bench_tracking(path: Path, sequence: str, n_frames: int, depth: str, weights
     return out
 
 
-def bench_frontend(path: Path, sequence: str) -> dict:
-    """The frontend against frame-to-frame PnP odometry on the same stereo frames and depth."""
+def bench_frontend(path: Path, sequence: str, ba: bool = True) -> dict:
+    """The frontend (with or without local BA) against frame-to-frame PnP odometry on the same stereo frames and depth.
+
+    The frontend's trajectory is the final one: each frame relative to the keyframe it was
+    tracked from, composed with that keyframe's pose after local mapping (as ORB-SLAM writes it).
+    """
     ds = build_dataset("kitti", path, sequence)
     if not ds.has_stereo or ds.gt_poses is None:
         raise SystemExit(f"{path}: needs stereo pairs and GT poses")
     source = build_depth_source(DepthConfig(source="stereo"), ds.camera)
-    fe = Frontend(FrontendConfig(), ds.camera)
+    cfg = FrontendConfig.model_validate({"mapping": {"ba": {"enabled": ba}}})
+    fe = Frontend(cfg, ds.camera, depth_kind="stereo")
     base = FrameToFrameOdometry(ds.camera)
-    est, bl, states = [], [], []
+    rel, bl, states, ms = [], [], [], []
     for i in range(len(ds)):
         frame = ds[i]
         d = source.depth(frame)
+        t0 = time.perf_counter()
         r = fe.track(i, frame.timestamp_s, frame.rgb, d)
-        est.append(r.T_world_cam)
+        ms.append((time.perf_counter() - t0) * 1000)
+        kf = fe.keyframes[-1]
+        rel.append((kf.id, inv_se3(kf.T_world_cam) @ r.T_world_cam))
         states.append(r.state)
         bl.append(base.track(frame.rgb, d))
+    est = np.array([fe.keyframes[k].T_world_cam @ T for k, T in rel])
     t, gt = ds.timestamps_s, ds.gt_poses
     out = {}
-    tab = Table(title=f"frontend vs frame-to-frame PnP, {ds.description}, stereo depth (SGBM)")
+    label = "semslam frontend"
+    tab = Table(title=f"frontend ({'with' if ba else 'without'} local BA) vs frame-to-frame PnP, {ds.description}, stereo depth (SGBM)")
     for c in ("method", "frames tracked", "ATE SE(3) m", "ATE Sim(3) m", "scale", "rel. trans. err / 10 m %", "end-point err m"):
         tab.add_column(c)
-    for name, P in (("semslam frontend", np.array(est)), ("frame-to-frame PnP", np.array(bl))):
+    for name, P in ((label, est), ("frame-to-frame PnP", np.array(bl))):
         m = evaluate(t, P, t, gt)
         r10 = rpe_percent_over_distance(P, gt, delta_m=10.0)
         end = float(np.linalg.norm(P[-1, :3, 3] - gt[-1, :3, 3]))
@@ -100,5 +111,72 @@ def bench_frontend(path: Path, sequence: str) -> dict:
                      "rel_trans_10m_percent": r10["rmse"] if r10 else None, "end_err_m": end, "tracked": tracked}
         tab.add_row(name, f"{tracked}/{len(P)}", f"{m['ate_se3']['rmse']:.4f}", f"{m['ate_sim3']['rmse']:.4f}", f"{m['ate_sim3']['scale']:.4f}",
                     f"{r10['rmse']:.3f}" if r10 else "-", f"{end:.3f}")
+    Console().print(tab)
+    mapper = fe.mapper
+    ba_ms = np.array(mapper.ba_ms) if mapper.ba_ms else np.zeros(1)
+    out["cost"] = {"frame_ms_median": float(np.median(ms)), "keyframes": len(fe.keyframes),
+                   "culled_keyframes": mapper.n_culled_keyframes, "ba_ms_median": float(np.median(ba_ms)),
+                   "ba_ms_p90": float(np.percentile(ba_ms, 90)), "map_points": fe.map.n_alive}
+    Console().print(f"keyframes {len(fe.keyframes)} (culled {mapper.n_culled_keyframes}), map points {fe.map.n_alive}, "
+                    f"tracking+mapping {np.median(ms):.0f} ms/frame median, local BA {np.median(ba_ms):.0f} ms median "
+                    f"({np.percentile(ba_ms, 90):.0f} ms p90) per keyframe")
+    return out
+
+
+class DriftingDepth:
+    """Stand-in for learned depth (not a network): the synthetic scene's depth, noisy as the scene's
+    ``depth_noise_m`` makes it, times a scale that drifts linearly from 1 to 1 + ``drift`` over
+    ``n`` frames, the way a monocular depth network drifts."""
+
+    name = "drifting"
+
+    def __init__(self, n: int, drift: float):
+        self.inner, self.n, self.drift = SensorDepth(DepthConfig()), n, drift
+
+    def scale(self, index: int) -> float:
+        return 1.0 + self.drift * min(index, self.n - 1) / (self.n - 1)
+
+    def depth(self, frame) -> np.ndarray:
+        return (self.inner.depth(frame) * np.float32(self.scale(frame.index))).astype(np.float32)
+
+
+def track_synthetic(n_frames: int, depth_noise_m: float, drift: float, ba: bool, size: tuple[int, int] = (320, 240)) -> dict:
+    """Track the synthetic loop with sensor depth (noisy, optionally drifting like a learned net), BA on or off.
+
+    Returns ATE SE(3) and Sim(3) (m) of the final trajectory (frames through their keyframes), the
+    local-BA ms per keyframe (median) and the frame count tracked.
+    """
+    ds = build_dataset("synthetic", None, n_frames=n_frames, width=size[0], height=size[1], depth_noise_m=depth_noise_m)
+    src = DriftingDepth(n_frames, drift) if drift else SensorDepth(DepthConfig())
+    cfg = FrontendConfig.model_validate({"mapping": {"ba": {"enabled": ba}}})
+    fe = Frontend(cfg, ds.camera, depth_kind="net" if drift else "sensor")
+    rel, states = [], []
+    for f in ds:
+        r = fe.track(f.index, f.timestamp_s, f.rgb, src.depth(f))
+        kf = fe.keyframes[-1]
+        rel.append((kf.id, inv_se3(kf.T_world_cam) @ r.T_world_cam))
+        states.append(r.state)
+    est = np.array([fe.keyframes[k].T_world_cam @ T for k, T in rel])
+    m = evaluate(ds.timestamps_s, est, ds.timestamps_s, ds.gt_poses)
+    return {"ate_se3": m["ate_se3"]["rmse"], "ate_sim3": m["ate_sim3"]["rmse"], "scale": m["ate_sim3"]["scale"],
+            "tracked": sum(s in ("OK", "INIT") for s in states), "frames": len(states), "keyframes": len(fe.keyframes),
+            "culled_keyframes": fe.mapper.n_culled_keyframes,
+            "ba_ms_median": float(np.median(fe.mapper.ba_ms)) if fe.mapper.ba_ms else 0.0}
+
+
+def bench_mapping(n_frames: int = 150) -> dict:
+    """Local BA's effect on the synthetic loop: noisy depth (std 0.004 z^2) and learned-like drifting
+    depth (std 0.01 z^2, scale 1 -> 1.3), BA on and off; ATE of the final trajectory and BA cost."""
+    cases = {"noisy depth (0.004 z^2)": (0.004, 0.0, "ate_se3"), "drifting depth (0.01 z^2, x1.3)": (0.01, 0.3, "ate_sim3")}
+    out = {}
+    tab = Table(title=f"local BA on the synthetic loop ({n_frames} frames, 320x240)")
+    for c in ("depth", "metric", "no BA m", "local BA m", "gain", "BA ms / keyframe (median)", "keyframes (culled)"):
+        tab.add_column(c)
+    for name, (noise, drift, metric) in cases.items():
+        off = track_synthetic(n_frames, noise, drift, ba=False)
+        on = track_synthetic(n_frames, noise, drift, ba=True)
+        out[name] = {"no_ba": off, "ba": on, "gain": off[metric] / max(on[metric], 1e-12)}
+        tab.add_row(name, metric, f"{off[metric]:.4f}", f"{on[metric]:.4f}", f"{out[name]['gain']:.2f}x",
+                    f"{on['ba_ms_median']:.0f}", f"{on['keyframes']} ({on['culled_keyframes']})")
     Console().print(tab)
     return out

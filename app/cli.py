@@ -273,11 +273,20 @@ def bench_tracking(
 def bench_frontend(
     path: Path = typer.Argument(Path("../shared/data/kitti_odometry_06_f0000-0050_stereo"), help="KITTI stereo root."),
     sequence: str = typer.Option("06", "--sequence", "-s"),
+    ba: bool = typer.Option(True, "--ba/--no-ba", help="Local bundle adjustment on each keyframe."),
 ) -> None:
-    """The frontend against frame-to-frame PnP odometry on the same stereo frames (ATE, drift)."""
+    """The frontend against frame-to-frame PnP odometry on the same stereo frames (ATE, drift, BA cost)."""
     from app.bench import bench_frontend as run_bench
 
-    run_bench(path, sequence)
+    run_bench(path, sequence, ba=ba)
+
+
+@bench_app.command("mapping")
+def bench_mapping_cmd(n_frames: int = typer.Option(150, "--n-frames", help="Frames of the synthetic loop.")) -> None:
+    """Local BA's effect and cost on the synthetic loop with noisy and with learned-like drifting depth."""
+    from app.bench import bench_mapping
+
+    bench_mapping(n_frames)
 
 
 train_app = typer.Typer(help="Train the learned parts (configs are YAML over the defaults in code).", no_args_is_help=True)

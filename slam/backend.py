@@ -66,6 +66,7 @@ class Backend:
         self._tracked: dict[int, np.ndarray] = {}
         self._frames: list[tuple[int, int, np.ndarray]] = []
         self._last_kf: int | None = None
+        frontend.pose_listeners.append(self.on_poses_refined)
 
     @property
     def loop_records(self) -> list[dict]:
@@ -93,9 +94,23 @@ class Backend:
         for cand in self.loop_closer.process(kf, frame.rgb, self.frontend.keyframes, depth):
             self.close_loop(cand)
 
+    def on_poses_refined(self, T_world_kf: dict[int, np.ndarray]) -> None:
+        """Local mapping moved keyframes (BA): hold their new poses, keeping each one's Sim(3) scale."""
+        for k, T in T_world_kf.items():
+            if k in self._held:
+                s = float(np.cbrt(np.linalg.det(self._held[k][:3, :3])))
+                S = T.copy()
+                S[:3, :3] *= s
+                self._held[k] = S
+
     def close_loop(self, cand: LoopCandidate) -> bool:
-        """Add a verified loop to the graph, re-solve, and correct the frontend if the graph keeps it."""
+        """Add a verified loop to the graph, re-solve, and correct the frontend if the graph keeps it.
+
+        The graph first takes the keyframe poses as local mapping left them: odometry measurements
+        are re-measured between the held poses, so the loop correction keeps the BA's refinement.
+        """
         row = cand.row
+        self.graph.reset_odometry(self._held)
         q_before = self._held[cand.query_kf].copy()
         edge = self.graph.add_loop(cand.match_kf, cand.query_kf, cand.S_match_query)
         row["chi2"] = edge.chi2

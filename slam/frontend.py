@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -24,8 +25,12 @@ from scipy.spatial import cKDTree
 
 from slam.features import FeatureConfig, Features, OrbExtractor, extract_features, hamming, select_matches
 from slam.geometry import T_to_rvec_tvec, inv_se3, project, rotation_angle_deg, rvec_tvec_to_T, transform
+from slam.local_mapping import DepthKind, LocalMapper, LocalMappingConfig
+from slam.map import Keyframe, MapPoints
 from slam.pose_optimizer import refine_pose
 from slam.types import Camera
+
+__all__ = ["Frontend", "FrontendConfig", "FrameResult", "Keyframe", "MapPoints"]
 
 log = logging.getLogger(__name__)
 
@@ -51,8 +56,8 @@ class FrontendConfig(BaseModel):
     """RANSAC iterations."""
     min_inliers: int = Field(25, ge=6)
     """Fewer inliers than this means tracking failed for the frame."""
-    local_keyframes: int = Field(8, ge=1)
-    """Map points seen by the last this-many keyframes form the local map."""
+    local_keyframes: int = Field(15, ge=1)
+    """The local map of tracking: points of the newest keyframe and its covisible keyframes, this many in all."""
     kf_max_frames: int = Field(10, ge=1)
     """Insert a keyframe at least every this-many frames."""
     kf_min_tracked_ratio: float = Field(0.75, gt=0, le=1)
@@ -65,10 +70,6 @@ class FrontendConfig(BaseModel):
     """Points with valid depth needed to start a map."""
     max_new_points_per_kf: int = Field(1000, ge=0)
     """Cap on map points created by one keyframe."""
-    cull_min_found_ratio: float = Field(0.25, ge=0, le=1)
-    """Points found in fewer than this fraction of the frames they should be visible in are culled."""
-    cull_min_visible: int = Field(8, ge=1)
-    """A point's found ratio is judged only after this many predicted visibilities."""
     depth_sigma_per_m2: float = Field(0.01, gt=0)
     """Depth noise model for fusing repeated measurements: sigma = this * z^2 (metres)."""
     virtual_baseline_m: float = Field(0.08, ge=0)
@@ -79,21 +80,8 @@ class FrontendConfig(BaseModel):
     35-40; 10 measured best on KITTI 06 stereo, where far SGBM depth is noisy)."""
     max_lost_frames: int = Field(5, ge=1)
     """After this many consecutive lost frames the frontend starts a new map at the predicted pose."""
-
-
-@dataclass
-class Keyframe:
-    """A keyframe: its pose, features and which map point each keypoint observes.
-
-    T_world_cam: (4, 4) float64. point_ids: (N,) int64 map point per keypoint, -1 for none.
-    """
-
-    id: int
-    frame_index: int
-    timestamp_s: float
-    T_world_cam: np.ndarray
-    features: Features
-    point_ids: np.ndarray
+    mapping: LocalMappingConfig = LocalMappingConfig()
+    """Local mapping on each keyframe: triangulation, fusion, culling, local bundle adjustment."""
 
 
 @dataclass
@@ -122,49 +110,6 @@ class FrameResult:
         return self.keyframe_id is not None
 
 
-class MapPoints:
-    """Struct of arrays for all map points; grows at keyframes, never shrinks (dead points are flagged).
-
-    xyz: (M, 3) float64 world metres. desc: (M, 32) uint8. weight: (M,) fused inverse variance.
-    ref_kf: (M,) keyframe the point moves with under pose corrections. last_kf: (M,) last keyframe
-    that observed it. n_visible / n_found: (M,) predicted visibilities and successful matches.
-    alive: (M,) bool. color: (M, 3) uint8 RGB.
-    """
-
-    def __init__(self) -> None:
-        self.xyz = np.zeros((0, 3))
-        self.desc = np.zeros((0, 32), np.uint8)
-        self.weight = np.zeros(0)
-        self.ref_kf = np.zeros(0, np.int64)
-        self.last_kf = np.zeros(0, np.int64)
-        self.n_visible = np.zeros(0, np.int64)
-        self.n_found = np.zeros(0, np.int64)
-        self.alive = np.zeros(0, bool)
-        self.color = np.zeros((0, 3), np.uint8)
-
-    def __len__(self) -> int:
-        return len(self.xyz)
-
-    @property
-    def n_alive(self) -> int:
-        return int(self.alive.sum())
-
-    def add(self, xyz: np.ndarray, desc: np.ndarray, weight: np.ndarray, kf_id: int, color: np.ndarray) -> np.ndarray:
-        """Append points; returns their ids (K,) int64."""
-        k = len(xyz)
-        ids = np.arange(len(self), len(self) + k, dtype=np.int64)
-        self.xyz = np.concatenate([self.xyz, xyz])
-        self.desc = np.concatenate([self.desc, desc])
-        self.weight = np.concatenate([self.weight, weight])
-        self.ref_kf = np.concatenate([self.ref_kf, np.full(k, kf_id, np.int64)])
-        self.last_kf = np.concatenate([self.last_kf, np.full(k, kf_id, np.int64)])
-        self.n_visible = np.concatenate([self.n_visible, np.ones(k, np.int64)])
-        self.n_found = np.concatenate([self.n_found, np.ones(k, np.int64)])
-        self.alive = np.concatenate([self.alive, np.ones(k, bool)])
-        self.color = np.concatenate([self.color, color.astype(np.uint8)])
-        return ids
-
-
 @dataclass
 class _Matches:
     """Keypoint index -> map point id pairs with their descriptor distances."""
@@ -179,7 +124,7 @@ class _Matches:
 class Frontend:
     """Depth-fed ORB tracking against a local map (see the module docstring)."""
 
-    def __init__(self, cfg: FrontendConfig, camera: Camera):
+    def __init__(self, cfg: FrontendConfig, camera: Camera, depth_kind: DepthKind = "sensor"):
         self.cfg, self.camera = cfg, camera
         self.K = camera.K.astype(np.float64)
         self.extractor = OrbExtractor(cfg.features)
@@ -189,6 +134,10 @@ class Frontend:
         self._close_depth_m = cfg.depth_residual_max_baselines * b
         self.map = MapPoints()
         self.keyframes: list[Keyframe] = []
+        self.mapper = LocalMapper(cfg.mapping, camera, self.map, self.keyframes, cfg.features.scale_factor,
+                                  depth_kind, cfg.depth_sigma_per_m2, cfg.virtual_baseline_m)
+        self.pose_listeners: list[Callable[[dict[int, np.ndarray]], None]] = []
+        """Called with {keyframe id: new T_world_cam} when local mapping moves keyframes (the back end follows)."""
         self._T_last: np.ndarray | None = None
         self._velocity = np.eye(4)
         self._velocity_known = False
@@ -318,8 +267,11 @@ class Frontend:
         return refine_pose(T_cw, self.map.xyz[pt], feats.uv[kp], d, self.K, self._bf, sigma)
 
     def _local_point_ids(self) -> np.ndarray:
-        kf_id = self.keyframes[-1].id
-        return np.nonzero(self.map.alive & (self.map.last_kf > kf_id - self.cfg.local_keyframes))[0]
+        """Alive points of the newest keyframe's covisibility window (ORB-SLAM's local map)."""
+        window = self.mapper.covis.local_window(self.keyframes[-1].id, self.cfg.local_keyframes, 1)
+        ids = np.unique(np.concatenate([self.keyframes[j].point_ids for j in window]))
+        ids = ids[ids >= 0]
+        return ids[self.map.alive[ids]]
 
     def _match_by_projection(self, feats: Features, point_ids: np.ndarray, T_world_cam: np.ndarray, radius_px: float) -> tuple[_Matches, np.ndarray]:
         """Match map points to keypoints near their projections under ``T_world_cam``.
@@ -415,7 +367,10 @@ class Frontend:
         )
 
     def _insert_keyframe(self, index, timestamp_s, rgb, feats: Features, T_world_cam, matches: _Matches) -> int:
-        """Fuse depth of matched points, create points from unmatched keypoints with depth, cull."""
+        """Create points from unmatched keypoints with depth, then run local mapping on the new keyframe.
+
+        Without local BA, the depth of matched points is fused instead (inverse-variance mean).
+        """
         cfg, mp = self.cfg, self.map
         kf_id = len(self.keyframes)
         point_ids = np.full(len(feats), -1, np.int64)
@@ -424,7 +379,7 @@ class Frontend:
         # Fuse new depth measurements of matched points (inverse-variance weighted mean).
         has_d = feats.has_depth[matches.kp]
         kp, pt = matches.kp[has_d], matches.pt[has_d]
-        if len(kp):
+        if len(kp) and not cfg.mapping.ba.enabled:
             z = feats.depth_m[kp].astype(np.float64)
             w_new = 1.0 / (cfg.depth_sigma_per_m2 * z ** 2) ** 2
             x_new = transform(T_world_cam, feats.xyz_cam[kp])
@@ -434,8 +389,6 @@ class Frontend:
             w_old = mp.weight[pt]
             mp.xyz[pt] = (mp.xyz[pt] * w_old[:, None] + x_new * w_new[:, None]) / (w_old + w_new)[:, None]
             mp.weight[pt] = w_old + w_new
-        mp.desc[matches.pt] = feats.desc[matches.kp]
-        mp.last_kf[matches.pt] = kf_id
 
         # New points from unmatched keypoints with valid depth, nearest first.
         new = np.nonzero((point_ids < 0) & feats.has_depth)[0]
@@ -447,13 +400,17 @@ class Frontend:
             point_ids[new] = mp.add(transform(T_world_cam, feats.xyz_cam[new]), feats.desc[new],
                                     1.0 / (cfg.depth_sigma_per_m2 * z ** 2) ** 2, kf_id, color)
 
-        # Cull points that are rarely found where they should be visible.
-        judged = mp.n_visible >= cfg.cull_min_visible
-        mp.alive &= ~(judged & (mp.n_found < cfg.cull_min_found_ratio * mp.n_visible))
-
-        self.keyframes.append(Keyframe(kf_id, index, timestamp_s, T_world_cam.copy(), feats, point_ids))
+        kf = Keyframe(kf_id, index, timestamp_s, T_world_cam.copy(), feats, point_ids)
+        self.keyframes.append(kf)
         self._ref_tracked = None
         self._frames_since_kf = 0
+        # Local mapping: observations, triangulation, fusion, culling, local BA (slam.local_mapping).
+        moved = self.mapper.process(kf, rgb)
+        if moved:
+            if kf_id in moved:
+                self._T_last = moved[kf_id].copy()
+            for fn in self.pose_listeners:
+                fn(moved)
         return kf_id
 
     # ----------------------------------------------------------------- back-end seam
@@ -466,6 +423,7 @@ class Frontend:
         scale of its coordinates (a Sim(3) back end; default 1): its map points also scale by it
         about the keyframe's camera, and a change of the newest keyframe's scale also rescales the
         motion model and all later depth (``depth_scale``), so new points agree with the corrected map.
+        A keyframe's own keypoint depths scale with it too: local BA keeps using them as measurements.
         """
         if not T_world_kf:
             return
@@ -473,9 +431,13 @@ class Frontend:
         deltas = {}
         for kf_id, T_new in T_world_kf.items():
             kf = self.keyframes[kf_id]
-            S = np.diag([scales.get(kf_id, 1.0)] * 3 + [1.0])
+            s = scales.get(kf_id, 1.0)
+            S = np.diag([s] * 3 + [1.0])
             deltas[kf_id] = T_new @ S @ inv_se3(kf.T_world_cam)
             kf.T_world_cam = T_new.copy()
+            if s != 1.0:
+                kf.features.depth_m *= np.float32(s)
+                kf.features.xyz_cam *= s
         mp = self.map
         for kf_id, D in deltas.items():
             sel = mp.ref_kf == kf_id

@@ -336,6 +336,31 @@ class PoseGraph:
             self.optimize()
         return edge
 
+    def reset_odometry(self, S_world_kf: dict[int, np.ndarray]) -> None:
+        """Re-measure every odometry factor between the given poses and start from them.
+
+        S_world_kf: keyframe id -> (4, 4) pose (a similarity in sim3 mode) as the map now holds it
+        (after local bundle adjustment). Loop factors are kept; the next solve starts from these
+        poses, so a loop correction adds to the map's refinement instead of undoing it.
+        """
+        for e in self.edges:
+            if e.kind != "odometry" or e.i not in S_world_kf or e.j not in S_world_kf:
+                continue
+            T = inv_sim(S_world_kf[e.i]) @ S_world_kf[e.j]
+            if self.mode == "se3":
+                T = rigid(T)
+            e.T_i_j = T
+            x = to_gtsam(T, self.mode)
+            noise = _gaussian(e.sqrt_info)
+            e.factor = (gtsam.BetweenFactorPose3(e.i, e.j, x, noise) if self.mode == "se3"
+                        else gtsam.BetweenFactorSimilarity3(e.i, e.j, x, noise))
+        self._refresh_estimate()
+        values = gtsam.Values()
+        for k in self._ids:
+            values.insert(k, to_gtsam(S_world_kf[k] if k in S_world_kf else self._value(self._values, k), self.mode))
+        self._values = values
+        self._isam_in_sync = False
+
     # ------------------------------------------------------------- solving
     def optimize(self) -> OptimizeResult:
         """Full re-solve from the current estimate: gate the new loops, Levenberg-Marquardt, prune.

@@ -41,7 +41,7 @@ class SlamSystem:
                  predictor: DepthPredictor | None = None):
         self.cfg, self.camera = cfg, camera
         self.depth_source = depth_source or build_depth_source(cfg.depth, camera, predictor)
-        self.frontend = Frontend(cfg.frontend, camera)
+        self.frontend = Frontend(cfg.frontend, camera, depth_kind=cfg.depth.source)
         self._listeners: list[KeyframeListener] = []
 
     def add_keyframe_listener(self, fn: KeyframeListener) -> None:

@@ -1,0 +1,76 @@
+"""The covisibility graph: keyframes linked by the number of map points they both observe.
+
+As in ORB-SLAM (Mur-Artal et al. 2015, Sec. III-D), an edge's weight is the number of shared map
+points; the local map of tracking and the window of local bundle adjustment come from a
+keyframe's strongest neighbours instead of "the last N keyframes". Connections are recomputed
+from the points' observations whenever a keyframe gains or loses observations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slam.map import Keyframe, MapPoints
+
+
+class CovisibilityGraph:
+    """Symmetric keyframe graph: ``weight(i, j)`` = map points observed by both (module docstring)."""
+
+    def __init__(self) -> None:
+        self._w: dict[int, dict[int, int]] = {}
+
+    def __contains__(self, kf_id: int) -> bool:
+        return kf_id in self._w
+
+    def __len__(self) -> int:
+        return len(self._w)
+
+    def weight(self, i: int, j: int) -> int:
+        return self._w.get(i, {}).get(j, 0)
+
+    def update(self, kf: Keyframe, points: MapPoints) -> None:
+        """Recompute ``kf``'s edges from the observations of the points it observes."""
+        ids = kf.point_ids[kf.point_ids >= 0]
+        ids = ids[points.alive[ids]]
+        others = [o for p in ids.tolist() for o in points.obs[p] if o != kf.id]
+        counts = np.bincount(np.asarray(others, np.int64)) if others else np.zeros(0, np.int64)
+        new = {int(j): int(c) for j, c in enumerate(counts) if c > 0}
+        for j in self._w.get(kf.id, {}):
+            if j not in new and j in self._w:
+                self._w[j].pop(kf.id, None)
+        self._w[kf.id] = new
+        for j, c in new.items():
+            self._w.setdefault(j, {})[kf.id] = c
+
+    def remove(self, kf_id: int) -> None:
+        """Drop a keyframe and its edges (keyframe culling)."""
+        for j in self._w.pop(kf_id, {}):
+            self._w.get(j, {}).pop(kf_id, None)
+
+    def neighbors(self, kf_id: int, min_weight: int = 1, n: int | None = None) -> list[int]:
+        """Covisible keyframes of ``kf_id`` with weight >= ``min_weight``, strongest first (at most ``n``)."""
+        items = [(c, j) for j, c in self._w.get(kf_id, {}).items() if c >= min_weight]
+        items.sort(reverse=True)
+        return [j for _, j in items[:n]]
+
+    def local_window(self, kf_id: int, n_local: int, min_weight: int) -> list[int]:
+        """``kf_id`` and its strongest covisible keyframes, then neighbours of neighbours, ``n_local`` in all.
+
+        This is ORB-SLAM's local keyframe set (``UpdateLocalKeyFrames``): the current keyframe's
+        neighbours first; when they do not fill the window, their own best neighbours.
+        """
+        out = [kf_id]
+        seen = {kf_id}
+        for j in self.neighbors(kf_id, min_weight):
+            if len(out) >= n_local:
+                return out
+            out.append(j)
+            seen.add(j)
+        for j in list(out[1:]):
+            for k in self.neighbors(j, min_weight, n=10):
+                if len(out) >= n_local:
+                    return out
+                if k not in seen:
+                    out.append(k)
+                    seen.add(k)
+        return out

@@ -1,0 +1,166 @@
+"""The map's data: keyframes and multi-view map points with their observations.
+
+A map point is observed by several keyframes: ``MapPoints.obs[p]`` maps keyframe id -> keypoint
+index, and each keyframe's ``point_ids[k]`` is the map point its keypoint ``k`` observes (-1 for
+none). The two views are kept consistent by ``add_observation`` / ``erase_observation`` /
+``replace``, the only places that change them. No I/O here.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from slam.features import Features, hamming
+
+
+@dataclass
+class Keyframe:
+    """A keyframe: its pose, features and which map point each keypoint observes.
+
+    T_world_cam: (4, 4) float64. point_ids: (N,) int64 map point per keypoint, -1 for none.
+    culled: removed by keyframe culling; it stays listed (results, pose graph) and its pose
+    follows ``parent`` through ``T_parent_kf`` (4, 4) float64.
+    """
+
+    id: int
+    frame_index: int
+    timestamp_s: float
+    T_world_cam: np.ndarray
+    features: Features
+    point_ids: np.ndarray
+    culled: bool = False
+    parent: int | None = None
+    T_parent_kf: np.ndarray | None = None
+
+
+class MapPoints:
+    """Struct of arrays for all map points; grows at keyframes, never shrinks (dead points are flagged).
+
+    xyz: (M, 3) float64 world metres. desc: (M, 32) uint8 representative descriptor (ORB-SLAM's
+    distinctive descriptor: the observation with the least median distance to the others).
+    normal: (M, 3) float64 unit mean viewing direction (world). weight: (M,) fused inverse
+    variance of the depth measurements. ref_kf: (M,) keyframe the point moves with under pose
+    corrections (its first observer). last_kf: (M,) last keyframe that observed it. n_visible /
+    n_found: (M,) predicted visibilities and successful matches. alive: (M,) bool. color: (M, 3)
+    uint8 RGB. obs: per point, keyframe id -> keypoint index.
+    """
+
+    def __init__(self) -> None:
+        self.xyz = np.zeros((0, 3))
+        self.desc = np.zeros((0, 32), np.uint8)
+        self.normal = np.zeros((0, 3))
+        self.weight = np.zeros(0)
+        self.ref_kf = np.zeros(0, np.int64)
+        self.last_kf = np.zeros(0, np.int64)
+        self.n_visible = np.zeros(0, np.int64)
+        self.n_found = np.zeros(0, np.int64)
+        self.alive = np.zeros(0, bool)
+        self.color = np.zeros((0, 3), np.uint8)
+        self.obs: list[dict[int, int]] = []
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    @property
+    def n_alive(self) -> int:
+        return int(self.alive.sum())
+
+    def add(self, xyz: np.ndarray, desc: np.ndarray, weight: np.ndarray, kf_id: int, color: np.ndarray) -> np.ndarray:
+        """Append points (without observations: see ``add_observation``); returns their ids (K,) int64."""
+        k = len(xyz)
+        ids = np.arange(len(self), len(self) + k, dtype=np.int64)
+        self.xyz = np.concatenate([self.xyz, xyz])
+        self.desc = np.concatenate([self.desc, desc])
+        self.normal = np.concatenate([self.normal, np.zeros((k, 3))])
+        self.weight = np.concatenate([self.weight, weight])
+        self.ref_kf = np.concatenate([self.ref_kf, np.full(k, kf_id, np.int64)])
+        self.last_kf = np.concatenate([self.last_kf, np.full(k, kf_id, np.int64)])
+        self.n_visible = np.concatenate([self.n_visible, np.ones(k, np.int64)])
+        self.n_found = np.concatenate([self.n_found, np.ones(k, np.int64)])
+        self.alive = np.concatenate([self.alive, np.ones(k, bool)])
+        self.color = np.concatenate([self.color, color.astype(np.uint8)])
+        self.obs.extend({} for _ in range(k))
+        return ids
+
+    # ------------------------------------------------------------- observations
+    def add_observations(self, kf: Keyframe, kp: np.ndarray) -> None:
+        """Record that keyframe ``kf`` observes ``kf.point_ids[kp]`` at keypoints ``kp`` (K,) int64."""
+        for k, p in zip(kp.tolist(), kf.point_ids[kp].tolist()):
+            self.obs[p][kf.id] = k
+        self.last_kf[kf.point_ids[kp]] = np.maximum(self.last_kf[kf.point_ids[kp]], kf.id)
+
+    def erase_observation(self, kf: Keyframe, p: int) -> None:
+        """Keyframe ``kf`` no longer observes point ``p``; a point left with no observation dies."""
+        k = self.obs[p].pop(kf.id, None)
+        if k is not None and kf.point_ids[k] == p:
+            kf.point_ids[k] = -1
+        if not self.obs[p]:
+            self.alive[p] = False
+
+    def kill(self, p: int, keyframes: list[Keyframe]) -> None:
+        """Remove point ``p`` and all its observations."""
+        for kf_id, k in self.obs[p].items():
+            if keyframes[kf_id].point_ids[k] == p:
+                keyframes[kf_id].point_ids[k] = -1
+        self.obs[p] = {}
+        self.alive[p] = False
+
+    def replace(self, p_old: int, p_new: int, keyframes: list[Keyframe]) -> None:
+        """Fuse duplicate ``p_old`` into ``p_new``: its observations move over unless the keyframe
+        already observes ``p_new``; ``p_old`` dies (ORB-SLAM's ``MapPoint::Replace``)."""
+        if p_old == p_new:
+            return
+        for kf_id, k in self.obs[p_old].items():
+            kf = keyframes[kf_id]
+            if kf_id in self.obs[p_new]:
+                if kf.point_ids[k] == p_old:
+                    kf.point_ids[k] = -1
+            else:
+                kf.point_ids[k] = p_new
+                self.obs[p_new][kf_id] = k
+        self.n_visible[p_new] += self.n_visible[p_old]
+        self.n_found[p_new] += self.n_found[p_old]
+        self.last_kf[p_new] = max(self.last_kf[p_new], self.last_kf[p_old])
+        self.obs[p_old] = {}
+        self.alive[p_old] = False
+
+    def n_obs(self, ids: np.ndarray) -> np.ndarray:
+        """Number of observing keyframes of each point ``ids`` (K,) -> (K,) int64."""
+        return np.fromiter((len(self.obs[p]) for p in ids.tolist()), np.int64, len(ids))
+
+    def update_descriptors_and_normals(self, ids: np.ndarray, keyframes: list[Keyframe], max_obs: int = 8) -> None:
+        """Recompute the representative descriptor and the mean viewing direction of points ``ids``
+        from their (up to ``max_obs`` latest) observations (ORB-SLAM's ComputeDistinctiveDescriptors
+        and UpdateNormalAndDepth), vectorised over points."""
+        ids = np.asarray([p for p in np.unique(ids).tolist() if self.alive[p] and self.obs[p]], np.int64)
+        if len(ids) == 0:
+            return
+        D = np.zeros((len(ids), max_obs, 32), np.uint8)
+        C = np.zeros((len(ids), max_obs, 3))
+        valid = np.zeros((len(ids), max_obs), bool)
+        for i, p in enumerate(ids.tolist()):
+            items = sorted(self.obs[p].items())[-max_obs:]
+            for j, (kf_id, k) in enumerate(items):
+                kf = keyframes[kf_id]
+                D[i, j] = kf.features.desc[k]
+                C[i, j] = kf.T_world_cam[:3, 3]
+                valid[i, j] = True
+        # Pairwise Hamming distances within each point's observations; the median over valid ones.
+        a = D[:, :, None, :].repeat(max_obs, 2).reshape(-1, 32)
+        b = D[:, None, :, :].repeat(max_obs, 1).reshape(-1, 32)
+        d = hamming(a, b).reshape(len(ids), max_obs, max_obs).astype(np.float64)
+        pair_ok = valid[:, :, None] & valid[:, None, :]
+        d[~pair_ok] = np.nan
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # rows of unused slots are all NaN
+            med = np.nanmedian(d, axis=2)
+        med[~valid] = np.inf
+        best = np.argmin(med, axis=1)
+        self.desc[ids] = D[np.arange(len(ids)), best]
+        rays = self.xyz[ids][:, None, :] - C
+        rays /= np.maximum(np.linalg.norm(rays, axis=2, keepdims=True), 1e-12)
+        n = (rays * valid[:, :, None]).sum(1)
+        self.normal[ids] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
