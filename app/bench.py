@@ -34,7 +34,7 @@ def bench_tracking(path: Path, sequence: str, n_frames: int, depth: str, weights
 
         predictor = load_depth_predictor(weights)
     source = build_depth_source(dcfg, ds.camera, predictor)
-    fe = Frontend(FrontendConfig(), ds.camera)
+    fe = Frontend(FrontendConfig(), ds.camera, depth_kind=depth)
     bf = cv2.BFMatcher(cv2.NORM_HAMMING)
     rows, ref_ms, prev_desc = [], [], None
     n = min(n_frames, len(ds))
@@ -58,7 +58,9 @@ def bench_tracking(path: Path, sequence: str, n_frames: int, depth: str, weights
     mean = {k: float(np.mean([r.get(k, 0.0) for r in rows])) for k in keys}
     tracking = float(np.mean([sum(r.get(k, 0.0) for k in TRACKING_PARTS) for r in rows]))
     ref = float(np.mean(ref_ms))
-    out = {"frames": len(rows), "ms_per_frame": mean, "tracking_ms": tracking, "orb_plus_match_ms": ref, "ratio": tracking / ref}
+    ba = np.asarray(fe.mapper.ba_ms) if fe.mapper.ba_ms else np.zeros(1)
+    out = {"frames": len(rows), "ms_per_frame": mean, "tracking_ms": tracking, "orb_plus_match_ms": ref, "ratio": tracking / ref,
+           "keyframes": len(fe.keyframes), "ba_ms_median": float(np.median(ba))}
     t = Table(title=f"tracking speed, {ds.description}, depth {depth} (first frame excluded)")
     t.add_column("module")
     t.add_column("ms / frame", justify="right")
@@ -67,6 +69,7 @@ def bench_tracking(path: Path, sequence: str, n_frames: int, depth: str, weights
     t.add_row("tracking (features+matching+pnp+refine)", f"{tracking:.2f}")
     t.add_row("ORB extraction + one descriptor match", f"{ref:.2f}")
     t.add_row("ratio (target <= 2)", f"{tracking / ref:.2f}")
+    t.add_row(f"local BA per keyframe, median ({len(fe.keyframes)} keyframes; inside 'mapping')", f"{np.median(ba):.2f}")
     Console().print(t)
     return out
 

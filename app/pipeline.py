@@ -237,6 +237,7 @@ class Pipeline:
                         metrics["trajectory_before_loops"] = evaluate(t_tr, P_tr, ds.timestamps_s[sl], ds.gt_poses[sl])
                 except SemslamError as e:
                     log.warning("evaluation failed: %s", e)
+            metrics["mapping"] = sysm.frontend.mapper.summary()
             metrics["loops"] = self.backend.summary()
             if self.semantic is not None:
                 self.semantic.write(writer.dir)

@@ -40,15 +40,15 @@ class BundleAdjustmentConfig(BaseModel):
 
     enabled: bool = True
     """Run local BA on every new keyframe (off: points are only fused, poses only tracked)."""
-    window_keyframes: int = Field(10, ge=1)
+    window_keyframes: int = Field(5, ge=1)
     """Keyframes optimised together: the new one and its strongest covisible keyframes."""
     min_covisibility: int = Field(15, ge=1)
     """Covisibility weight (shared points) for a keyframe to enter the window."""
-    max_fixed_keyframes: int = Field(10, ge=0)
+    max_fixed_keyframes: int = Field(5, ge=0)
     """Keyframes outside the window that see its points are held fixed; at most this many, most shared first."""
-    iterations: int = Field(3, ge=1)
+    iterations: int = Field(2, ge=1)
     """Levenberg-Marquardt iterations of the robust solve."""
-    refine_iterations: int = Field(2, ge=0)
+    refine_iterations: int = Field(1, ge=0)
     """Iterations of the second solve, without the outliers (0 skips it)."""
     depth_max_baselines: float = Field(40.0, ge=0)
     """A keypoint's depth enters BA only closer than this many (real or virtual) baselines (ORB-SLAM2: 35-40)."""

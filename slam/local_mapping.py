@@ -102,6 +102,9 @@ class LocalMapper:
         self._recent: list[tuple[int, int]] = []
         self.last_stats: dict = {}
         self.ba_ms: list[float] = []
+        """Wall-clock ms of each local BA."""
+        self.ba_cpu_ms: list[float] = []
+        """CPU ms of each local BA on this thread (the figure to read on a busy machine)."""
         self.n_culled_keyframes = 0
 
     # ------------------------------------------------------------- the keyframe path
@@ -137,10 +140,11 @@ class LocalMapper:
 
         moved: dict[int, np.ndarray] = {}
         if cfg.ba.enabled and len(self.keyframes) > 1:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.thread_time()
             moved = self._local_ba(kf, st)
             st["ba_ms"] = _ms(t)
             self.ba_ms.append(st["ba_ms"])
+            self.ba_cpu_ms.append((time.thread_time() - c) * 1000.0)
         if cfg.keyframe_culling:
             t = time.perf_counter()
             self._cull_keyframes(kf)
@@ -148,6 +152,19 @@ class LocalMapper:
         moved.update(self._follow_parents(moved))
         self.last_stats = st
         return moved
+
+    def summary(self) -> dict:
+        """Local mapping figures for ``metrics.json``: BA cost, culled keyframes, multi-view points."""
+        alive = np.nonzero(self.map.alive)[0]
+        n_obs = self.map.n_obs(alive)
+        ba = np.asarray(self.ba_ms) if self.ba_ms else np.zeros(0)
+        return {"local_ba": self.cfg.ba.enabled, "ba_runs": int(len(ba)),
+                "ba_ms_median": float(np.median(ba)) if len(ba) else None,
+                "ba_ms_max": float(ba.max()) if len(ba) else None,
+                "ba_cpu_ms_median": float(np.median(self.ba_cpu_ms)) if self.ba_cpu_ms else None,
+                "keyframes_culled": self.n_culled_keyframes,
+                "points_seen_by_3_or_more_keyframes": int((n_obs >= 3).sum()),
+                "mean_observations_per_point": float(n_obs.mean()) if len(n_obs) else 0.0}
 
     # ------------------------------------------------------------- culling of points
     def _cull_points(self, kf_id: int) -> None:
