@@ -365,13 +365,11 @@ class LocalMapper:
         pts = pts[mp.alive[pts]]
         if len(pts) == 0:
             return {}
-        # Fixed keyframes: outside the window, observing the window's points; most shared first.
-        counts: dict[int, int] = {}
-        for p in pts.tolist():
-            for o in mp.obs[p]:
-                if o not in wset:
-                    counts[o] = counts.get(o, 0) + 1
-        fixed = sorted(counts, key=lambda o: -counts[o])[: cfg.ba.max_fixed_keyframes]
+        # Fixed keyframes: outside the window, observing the window's points (so among the window's
+        # covisible keyframes); most shared first.
+        cand = {o for j in window for o in self.covis.neighbors(j)} - wset
+        counts = {o: int(np.isin(self.keyframes[o].point_ids, pts).sum()) for o in cand if not self.keyframes[o].culled}
+        fixed = [o for o in sorted(counts, key=lambda o: -counts[o]) if counts[o] > 0][: cfg.ba.max_fixed_keyframes]
         if 0 in wset or not fixed:
             # The gauge: the map's first keyframe, else the window's oldest, never moves.
             anchor = 0 if 0 in wset else min(window)
@@ -379,24 +377,22 @@ class LocalMapper:
                 anchor = min(j for j in window if j != kf.id)
             window = [j for j in window if j != anchor]
             fixed = [anchor] + fixed
+        if self.depth_kind == "none" and len(fixed) < 2 and len(window) > 1:
+            # Without depth the scale is free too: a second keyframe holds it.
+            second = min(j for j in window if j != kf.id)
+            window = [j for j in window if j != second]
+            fixed.append(second)
         members = window + fixed
-        kf_obs, pt_obs, kp_obs = [], [], []
-        row = {p: i for i, p in enumerate(pts.tolist())}
-        mset = set(members)
-        for p in pts.tolist():
-            for o, k in mp.obs[p].items():
-                if o in mset:
-                    kf_obs.append(o)
-                    pt_obs.append(row[p])
-                    kp_obs.append(k)
-        kf_obs, pt_obs, kp_obs = (np.asarray(a, np.int64) for a in (kf_obs, pt_obs, kp_obs))
-        uv = np.zeros((len(kf_obs), 2))
-        octave = np.zeros(len(kf_obs), np.int64)
-        depth = np.zeros(len(kf_obs))
-        for o in np.unique(kf_obs).tolist():
-            sel = kf_obs == o
-            f = self.keyframes[o].features
-            uv[sel], octave[sel], depth[sel] = f.uv[kp_obs[sel]], f.octave[kp_obs[sel]], f.depth_m[kp_obs[sel]]
+        # Observations from the members' keypoint -> point tables (kept equal to the points' own).
+        parts = []
+        for o in members:
+            f, ids = self.keyframes[o].features, self.keyframes[o].point_ids
+            k = np.nonzero(np.isin(ids, pts))[0]
+            parts.append((np.full(len(k), o), np.searchsorted(pts, ids[k]), k, f.uv[k], f.octave[k], f.depth_m[k]))
+        kf_obs, pt_obs, kp_obs = (np.concatenate([p[i] for p in parts]).astype(np.int64) for i in range(3))
+        uv = np.concatenate([p[3] for p in parts]).reshape(-1, 2)
+        octave = np.concatenate([p[4] for p in parts]).astype(np.int64)
+        depth = np.concatenate([p[5] for p in parts]).astype(np.float64)
         sigma = self.scale_factor ** octave.astype(np.float64)
         use_d = (self.depth_kind != "none") & (depth > 0) & (depth < cfg.ba.depth_max_baselines * self.baseline_m)
         u_right = np.where(use_d, uv[:, 0] - self.bf / np.where(depth > 0, depth, 1.0), np.nan)
@@ -453,31 +449,38 @@ class LocalMapper:
 
     # ------------------------------------------------------------- keyframe culling
     def _cull_keyframes(self, kf: Keyframe) -> None:
+        """Check the new keyframe's strongest covisible keyframes (the BA window's) for redundancy."""
         cfg, mp = self.cfg, self.map
-        for j in self.covis.neighbors(kf.id, 1):
+        for j in self.covis.neighbors(kf.id, 1, cfg.ba.window_keyframes * 2):
             kfj = self.keyframes[j]
             if j == 0 or kfj.culled or j == kf.id:
                 continue
             ids = kfj.point_ids
             kp = np.nonzero(ids >= 0)[0]
-            if len(kp) == 0:
+            kp = kp[mp.alive[ids[kp]]]
+            if self.depth_kind != "none":
+                # RGB-D / stereo: only close points count (ORB-SLAM2).
+                d = kfj.features.depth_m[kp]
+                kp = kp[(d > 0) & (d < cfg.ba.depth_max_baselines * self.baseline_m)]
+            total = len(kp)
+            if total == 0:
                 continue
-            redundant, total = 0, 0
+            # Stop as soon as too many points are not redundant: most keyframes are kept.
+            allowed = (1.0 - cfg.kf_redundancy) * total
+            not_redundant = 0
             for k, p in zip(kp.tolist(), ids[kp].tolist()):
-                if not mp.alive[p]:
-                    continue
-                if self.depth_kind != "none" and not self._has_depth(kfj, k):
-                    continue
-                total += 1
                 octave = kfj.features.octave[k]
                 n = 0
                 for o, ko in mp.obs[p].items():
                     if o != j and self.keyframes[o].features.octave[ko] <= octave + 1:
                         n += 1
                         if n >= cfg.kf_redundant_observers:
-                            redundant += 1
                             break
-            if total and redundant > cfg.kf_redundancy * total:
+                if n < cfg.kf_redundant_observers:
+                    not_redundant += 1
+                    if not_redundant >= allowed:
+                        break
+            else:
                 self._remove_keyframe(kfj)
 
     def _remove_keyframe(self, kfj: Keyframe) -> None:

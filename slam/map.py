@@ -8,7 +8,6 @@ none). The two views are kept consistent by ``add_observation`` / ``erase_observ
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -151,12 +150,12 @@ class MapPoints:
         # Pairwise Hamming distances within each point's observations; the median over valid ones.
         a = D[:, :, None, :].repeat(max_obs, 2).reshape(-1, 32)
         b = D[:, None, :, :].repeat(max_obs, 1).reshape(-1, 32)
-        d = hamming(a, b).reshape(len(ids), max_obs, max_obs).astype(np.float64)
+        d = hamming(a, b).reshape(len(ids), max_obs, max_obs)
         pair_ok = valid[:, :, None] & valid[:, None, :]
-        d[~pair_ok] = np.nan
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # rows of unused slots are all NaN
-            med = np.nanmedian(d, axis=2)
+        # Median over the valid entries of each row: unused slots sort last.
+        d = np.sort(np.where(pair_ok, d, 10_000), axis=2)
+        n_valid = valid.sum(1)
+        med = np.take_along_axis(d, ((n_valid - 1) // 2)[:, None, None].repeat(max_obs, 1), axis=2)[:, :, 0].astype(np.float64)
         med[~valid] = np.inf
         best = np.argmin(med, axis=1)
         self.desc[ids] = D[np.arange(len(ids)), best]

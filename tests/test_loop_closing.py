@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.bench import DriftingDepth
 from slam.backend import Backend, BackendConfig
 from slam.datasets import build_dataset
-from slam.depth import DepthConfig, SensorDepth
 from slam.features import FeatureConfig, OrbExtractor, extract_features
 from slam.frontend import Keyframe
 from slam.loop_closing import (
@@ -37,21 +37,6 @@ N_LOOP = 120
 N_EXTRA = 12
 SCALE_DRIFT = 0.3
 GEM_WEIGHTS = shared_dir() / "weights" / "imagenet_mobilenet_v2" / "mobilenet_v2_imagenet_features.pth"
-
-
-class DriftingDepth:
-    """Sensor depth made learned-like: noise from the scene (depth_noise_m) times a scale drifting linearly to 1 + drift."""
-
-    name = "drifting"
-
-    def __init__(self, n: int, drift: float):
-        self.inner, self.n, self.drift = SensorDepth(DepthConfig()), n, drift
-
-    def scale(self, index: int) -> float:
-        return 1.0 + self.drift * min(index, self.n - 1) / (self.n - 1)
-
-    def depth(self, frame: Frame) -> np.ndarray:
-        return (self.inner.depth(frame) * np.float32(self.scale(frame.index))).astype(np.float32)
 
 
 def room_distance(p: np.ndarray) -> np.ndarray:
