@@ -62,8 +62,11 @@ class LocalMappingConfig(BaseModel):
     """Covisible keyframes whose points are fused with the new keyframe's (0 turns fusion off)."""
     fuse_radius_px: float = Field(3.0, gt=0)
     """Fusion search radius, times scale_factor ** octave."""
-    min_observation_count: int = Field(3, ge=1)
-    """Two keyframes after its creation a point needs more than this many observations (with depth: 2 each)."""
+    min_observation_count: int = Field(1, ge=1)
+    """Two keyframes after its creation a point needs more than this many observations (with depth: 2
+    each). ORB-SLAM2 uses 3, which culls every depth point seen by one keyframe only; with a depth
+    source those are measured points, and the semantic map measured 20 % fewer labelled object
+    points with 3, so 1 keeps them (triangulated points have two views by construction)."""
     cull_min_found_ratio: float = Field(0.25, ge=0, le=1)
     """Points found in fewer than this fraction of the frames they should be visible in are culled."""
     cull_min_visible: int = Field(8, ge=1)
