@@ -61,12 +61,14 @@ def _print_summary(summary) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title="semslam run" + (" (interrupted)" if summary.interrupted else ""), show_header=False)
+    t = Table(title="semslam run" + ("" if summary.status == "finished" else f" ({summary.status})"), show_header=False)
     t.add_row("results", str(summary.run_dir))
-    t.add_row("frames", str(summary.n_frames))
+    t.add_row("status", summary.status + (f" ({summary.signal})" if summary.signal else ""))
+    t.add_row("frames", f"{summary.n_frames} ({summary.n_tracked} tracked)")
+    t.add_row("frames before initialisation", str(summary.n_before_init))
+    t.add_row("lost frames", str(summary.n_lost))
     t.add_row("keyframes", str(summary.n_keyframes))
     t.add_row("map points", str(summary.n_map_points))
-    t.add_row("lost frames", str(summary.n_lost))
     sem = (summary.metrics or {}).get("semantic")
     if sem:
         t.add_row("objects", f"{sem['objects']} ({sem['detector']}, {sem['detections']} detections on {sem['keyframes']} keyframes)")
@@ -94,6 +96,8 @@ def _run_with_viewer(cfg, progress: bool, viz: bool, rrd: Optional[Path], serve:
     from app.pipeline import Pipeline
 
     viewer = None
+    if rrd is not None:
+        check_output_file(rrd, "--rrd")
     if viz or rrd is not None or serve:
         from app.viewer_rerun import build_viewer
 
@@ -102,11 +106,44 @@ def _run_with_viewer(cfg, progress: bool, viz: bool, rrd: Optional[Path], serve:
             typer.echo(f"rerun web viewer: {viewer.web_url}")
     summary = Pipeline(cfg, viewer=viewer).run(progress=progress)
     _print_summary(summary)
-    if viewer is not None:
+    if viewer is not None and summary.status != "interrupted":
         from app.viewer_rerun import finish_viewer
 
         finish_viewer(viewer, summary.run_dir)
+    _raise_for_status(summary)
     return summary
+
+
+def _raise_for_status(summary) -> None:
+    """A failed run is an error; an interrupted one exits 128 + the signal's number, with one line."""
+    import signal
+
+    from slam.errors import TrackingLost
+
+    if summary.status == "failed":
+        raise TrackingLost(f"{summary.error}; results in {summary.run_dir} (status failed)")
+    if summary.status == "interrupted":
+        typer.echo(f"semslam: interrupted by {summary.signal} after {summary.n_frames} frames; "
+                   f"partial results in {summary.run_dir} (status interrupted)", err=True)
+        raise typer.Exit(128 + int(getattr(signal, summary.signal or "SIGINT", signal.SIGINT)))
+
+
+def check_output_file(path: Path, what: str) -> None:
+    """Raise ``OutputError`` unless ``path`` can be created or overwritten as a file (its folder is made)."""
+    from slam.errors import OutputError
+    from slam.files import describe_os_error
+
+    if path.is_dir():
+        raise OutputError(f"{what} {path}: is a folder; expected a file path")
+    existed = path.exists()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "ab"):
+            pass
+    except OSError as e:
+        raise OutputError(f"{what} {path}: cannot write there ({describe_os_error(e)})") from None
+    if not existed:
+        path.unlink(missing_ok=True)
 
 
 @app.command()
@@ -148,9 +185,7 @@ def run(
     if out_dir is not None:
         over["output"] = {"out_dir": str(out_dir)}
     cfg = load_config(config, over)
-    summary = _run_with_viewer(cfg, progress, viz, rrd, serve)
-    if summary.interrupted:
-        raise typer.Exit(130)
+    _run_with_viewer(cfg, progress, viz, rrd, serve)
 
 
 @app.command()
@@ -183,9 +218,15 @@ def eval_cmd(
     from rich.console import Console
     from rich.table import Table
 
-    from slam.errors import EvaluationError
+    from app.results import read_status
+    from slam.errors import EvaluationError, OutputError
+    from slam.files import atomic_write_text
     from slam.metrics import evaluate, read_tum
 
+    if not (max_dt_s >= 0 and max_dt_s < float("inf")):
+        raise EvaluationError(f"--max-dt {max_dt_s}: expected a tolerance in seconds >= 0")
+    if not result_dir.exists():
+        raise EvaluationError(f"{result_dir}: no such results folder or TUM file")
     est_file = result_dir / "poses_tum.txt" if result_dir.is_dir() else result_dir
     gt_file = gt or (result_dir / "gt_tum.txt")
     if not est_file.is_file():
@@ -194,9 +235,20 @@ def eval_cmd(
         raise EvaluationError(f"{gt_file}: no ground truth; pass --gt FILE (TUM format)")
     t_e, P_e = read_tum(est_file)
     t_g, P_g = read_tum(gt_file)
+    for f, t_f in ((est_file, t_e), (gt_file, t_g)):
+        if len(t_f) == 0:
+            raise EvaluationError(f"{f}: holds no poses; expected lines 'timestamp tx ty tz qx qy qz qw'")
     m = evaluate(t_e, P_e, t_g, P_g, max_dt_s=max_dt_s)
+    status = read_status(result_dir) if result_dir.is_dir() else None
+    if status and status.get("status") not in (None, "finished"):
+        logging.getLogger("semslam.eval").warning("%s: the run's status is %s%s; these figures cover its %s frames",
+                                                  result_dir, status["status"],
+                                                  f" ({status['error']})" if status.get("error") else "", status.get("frames", "?"))
     if result_dir.is_dir():
-        (result_dir / "eval.json").write_text(json.dumps(m, indent=2))
+        try:
+            atomic_write_text(result_dir / "eval.json", json.dumps(m, indent=2))
+        except OutputError as e:
+            logging.getLogger("semslam.eval").warning("%s; the figures are printed only", e)
     t = Table(title=f"eval {est_file}", show_header=False)
     t.add_row("poses matched", str(m["n_matched"]))
     t.add_row("ATE SE(3) rmse", f"{m['ate_se3']['rmse']:.6f} m")
@@ -257,7 +309,7 @@ app.add_typer(bench_app, name="bench")
 
 @bench_app.command("tracking")
 def bench_tracking(
-    path: Path = typer.Argument(Path("../shared/data/kitti_odometry_07_f0000-0159"), help="KITTI root."),
+    path: Optional[Path] = typer.Argument(None, help="KITTI root (default: kitti_odometry_07_f0000-0159 in the shared data)."),
     sequence: str = typer.Option("07", "--sequence", "-s"),
     n_frames: int = typer.Option(60, "--n-frames", "-n"),
     depth: DepthChoice = typer.Option(DepthChoice.stereo, "--depth", help="Depth source for the tracked run (stereo needs a pair, net needs weights)."),
@@ -266,19 +318,20 @@ def bench_tracking(
     """Per-module ms per frame, and tracking time against ORB extraction + one descriptor match."""
     from app.bench import bench_tracking as run_bench
 
+    path = _shared_default(path, "kitti_odometry_07_f0000-0159", "a KITTI root")
     run_bench(path, sequence, n_frames, depth.value, str(depth_weights) if depth_weights else None)
 
 
 @bench_app.command("frontend")
 def bench_frontend(
-    path: Path = typer.Argument(Path("../shared/data/kitti_odometry_06_f0000-0050_stereo"), help="KITTI stereo root."),
+    path: Optional[Path] = typer.Argument(None, help="KITTI stereo root (default: kitti_odometry_06_f0000-0050_stereo in the shared data)."),
     sequence: str = typer.Option("06", "--sequence", "-s"),
     ba: bool = typer.Option(True, "--ba/--no-ba", help="Local bundle adjustment on each keyframe."),
 ) -> None:
     """The frontend against frame-to-frame PnP odometry on the same stereo frames (ATE, drift, BA cost)."""
     from app.bench import bench_frontend as run_bench
 
-    run_bench(path, sequence, ba=ba)
+    run_bench(_shared_default(path, "kitti_odometry_06_f0000-0050_stereo", "a KITTI stereo root"), sequence, ba=ba)
 
 
 @bench_app.command("mapping")
@@ -287,6 +340,17 @@ def bench_mapping_cmd(n_frames: int = typer.Option(150, "--n-frames", help="Fram
     from app.bench import bench_mapping
 
     bench_mapping(n_frames)
+
+
+def _shared_default(path: Optional[Path], name: str, what: str) -> Path:
+    """``path``, or the shared data set ``name`` (found from the repository, not the working folder)."""
+    from slam.datasets.base import require_dir
+    from slam.paths import shared_dir
+
+    if path is None:
+        path = shared_dir() / "data" / name
+        what = f"{what}; the default, {name} in the shared data, is not there: pass PATH"
+    return require_dir(path, what)
 
 
 train_app = typer.Typer(help="Train the learned parts (configs are YAML over the defaults in code).", no_args_is_help=True)
@@ -350,7 +414,7 @@ def train_depth_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = type
 
 @app.command("eval-loops")
 def eval_loops_cmd(
-    dataset_dir: Path = typer.Argument(Path("../shared/data/rtabmap_loop_closure_samples"), help="Images + loop GT matrix."),
+    dataset_dir: Optional[Path] = typer.Argument(None, help="Images + loop GT matrix (default: rtabmap_loop_closure_samples in the shared data)."),
     backbone: str = typer.Option("mobilenet_v2", "--backbone"),
     layer: Optional[str] = typer.Option(None, "--layer", help="Backbone layer to tap (default per backbone)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", help="A trained MetricNet checkpoint."),
@@ -362,6 +426,7 @@ def eval_loops_cmd(
     """Loop detection PR curve, AP and max recall at 100 % precision for every MetricNet variant, GeM and the ORB BoW peer."""
     from nets.eval_loops import ALL_VARIANTS, BOW_VARIANT, GEM_VARIANT, eval_loops
 
+    dataset_dir = _shared_default(dataset_dir, "rtabmap_loop_closure_samples", "a folder of images with a loop GT matrix")
     variants = (*ALL_VARIANTS, GEM_VARIANT, BOW_VARIANT) if bow else (*ALL_VARIANTS, GEM_VARIANT)
     rep = eval_loops(dataset_dir, variants, backbone=backbone, layer=layer, out_dir=out_dir, min_gap=min_gap,
                      checkpoint=str(checkpoint) if checkpoint else None, bow_vocabulary=bow_vocabulary)
@@ -441,16 +506,51 @@ bench_app.command("viewer")(bench_viewer_command)
 
 
 def main() -> None:
+    """The ``semslam`` entry point: any error becomes one line on stderr and a non-zero exit.
+
+    ``SemslamError`` (bad input, unwritable output): exit 2. Any other exception is an internal
+    error: one line, exit 1, the traceback in the run's ``semslam.log`` (``SEMSLAM_DEBUG=1`` shows it).
+    """
+    import os
+
     from slam.errors import SemslamError
 
     try:
-        app()
+        rc = app(standalone_mode=False)
+    except typer.Abort:
+        typer.echo("semslam: interrupted", err=True)
+        sys.exit(130)
+    except typer.TyperException as e:  # usage errors: click's own message
+        e.show()
+        sys.exit(getattr(e, "exit_code", 2))
     except SemslamError as e:
-        typer.echo(f"semslam: error: {e}", err=True)
+        typer.echo(f"semslam: error: {_error_line(e)}", err=True)
         sys.exit(2)
     except KeyboardInterrupt:
         typer.echo("semslam: interrupted", err=True)
         sys.exit(130)
+    except OSError as e:
+        if os.environ.get("SEMSLAM_DEBUG"):
+            raise
+        where = f"{e.filename}: " if e.filename else ""
+        typer.echo(f"semslam: error: {where}{e.strerror or e}{_notes(e)}", err=True)
+        sys.exit(2)
+    except Exception as e:  # noqa: BLE001 (the one line a user sees instead of a traceback)
+        if os.environ.get("SEMSLAM_DEBUG"):
+            raise
+        typer.echo(f"semslam: internal error: {type(e).__name__}: {_error_line(e)} "
+                   "(a bug: please report it; SEMSLAM_DEBUG=1 shows the traceback)", err=True)
+        sys.exit(1)
+    sys.exit(rc if isinstance(rc, int) else 0)
+
+
+def _notes(e: BaseException) -> str:
+    notes = getattr(e, "__notes__", None)
+    return f" ({'; '.join(notes)})" if notes else ""
+
+
+def _error_line(e: BaseException) -> str:
+    return (" ".join(str(e).split()) or type(e).__name__) + _notes(e)
 
 
 if __name__ == "__main__":

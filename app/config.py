@@ -46,6 +46,9 @@ class OutputConfig(BaseModel):
     """Root of the results folders: ``<out_dir>/<dataset>-<sequence>/<timestamp>/``."""
     map_every_n_keyframes: int = Field(10, ge=1)
     """Rewrite ``map_points.npz`` every this-many keyframes (and at the end)."""
+    status_every_s: float = Field(5.0, gt=0)
+    """Rewrite ``metrics.json`` (status "running", counts so far) and, when keyframes were added,
+    the map at least this often, so a killed run leaves them this fresh."""
 
 
 class LoopsConfig(BaseModel):
@@ -91,6 +94,10 @@ class RunConfig(BaseModel):
     sharing cores with other work, makes torch much slower)."""
     backend: BackendConfig = BackendConfig()
     """Pose graph and loop verification."""
+    min_tracked_fraction: float = Field(0.5, ge=0, le=1)
+    """A run that tracks fewer than this fraction of its frames (frames before initialisation and
+    lost frames count against it) ends with status "failed" and a non-zero exit; one that never
+    initialises always does. 0 turns the fraction check off."""
 
 
 def _deep_update(base: dict, over: dict) -> dict:

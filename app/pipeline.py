@@ -1,14 +1,18 @@
 """The run loop: dataset -> SLAM system -> results folder and viewer.
 
 ``Pipeline`` owns I/O: it builds the dataset and the system from a ``RunConfig``, feeds frames,
-writes results as they are produced, and evaluates against ground truth at the end. A crash or
-Ctrl-C still leaves a readable results folder (poses, keyframes, timings, map so far).
+writes results as they are produced, and evaluates against ground truth at the end. A crash,
+Ctrl-C or SIGTERM still leaves a readable results folder (poses, keyframes, timings, map so far)
+whose ``metrics.json`` says how the run ended (``status``, see ``app.results.STATUSES``); the
+first Ctrl-C or SIGTERM stops the run after the current frame, a second Ctrl-C at once.
 """
 
 from __future__ import annotations
 
 import logging
+import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -16,30 +20,78 @@ from pathlib import Path
 import numpy as np
 
 from app.config import RunConfig, dump_config
-from app.results import ResultsWriter, make_run_dir
+from app.results import ResultsWriter, make_run_dir, point_latest
 from app.viewer import NullViewer, Viewer
 from slam.backend import Backend
 from slam.datasets import Dataset, build_dataset
-from slam.errors import SemslamError
+from slam.errors import DepthError, OutputError, SemslamError
 from slam.metrics import evaluate
 from slam.system import SlamSystem
 
 log = logging.getLogger(__name__)
 
 
+TRACKED_STATES = ("INIT", "OK", "RELOCALIZED")
+"""Frame states with an estimated pose; ``WAIT`` (before the map started) and ``LOST`` have none."""
+
+
 @dataclass
 class RunSummary:
-    """What a finished (or interrupted) run reports."""
+    """What a run reports, however it ended.
+
+    ``status``: "finished", "interrupted" (Ctrl-C / SIGTERM: ``signal`` names it), "crashed"
+    (``error`` says why) or "failed" (it ran to the end but never initialised, or tracked fewer
+    than ``min_tracked_fraction`` of its frames: ``error`` says so). ``n_before_init``: frames
+    before the first map started; ``n_lost``: frames whose pose is only a prediction.
+    """
 
     run_dir: Path
     n_frames: int = 0
     n_keyframes: int = 0
     n_map_points: int = 0
     n_lost: int = 0
+    n_before_init: int = 0
     fps: float = 0.0
-    interrupted: bool = False
+    status: str = "running"
+    signal: str | None = None
+    error: str | None = None
     metrics: dict | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def interrupted(self) -> bool:
+        """True when the run stopped before the end of its frames (interrupted or crashed)."""
+        return self.status in ("interrupted", "crashed")
+
+    @property
+    def n_tracked(self) -> int:
+        return self.n_frames - self.n_lost - self.n_before_init
+
+
+class _StopRequest:
+    """SIGINT / SIGTERM while running: the first one asks the loop to stop after the current frame
+    (so every file ends on a whole frame); a second SIGINT raises KeyboardInterrupt at once.
+    Installed only in the main thread (elsewhere Python has no signal handlers)."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, object] = {}
+
+    def __enter__(self) -> "_StopRequest":
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.signum = signum
+        log.warning("%s: stopping after the current frame (Ctrl-C again to stop at once)", signal.Signals(signum).name)
+
+    def __exit__(self, *exc) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h if h is not None else signal.SIG_DFL)
 
 
 def build_predictor(cfg: RunConfig):
@@ -64,7 +116,7 @@ def build_semantic_map(cfg: RunConfig, camera, system: SlamSystem):
     if name == "none":
         return None
     from maps.semantic_map import SemanticMap
-    from slam.errors import SemslamError
+    from slam.errors import DepthError, OutputError, SemslamError
 
     if name == "oracle":
         from maps.oracle import OracleDetector
@@ -122,6 +174,7 @@ class Pipeline:
             raise SemslamError(f"--start {d.start} is past the end of the sequence ({n} frames)")
         stop = n if d.n_frames is None else min(n, d.start + d.n_frames)
         self.indices = range(d.start, stop)
+        _check_depth_source(cfg, self.dataset)
         self.system = SlamSystem(cfg.slam, self.dataset.camera, predictor=build_predictor(cfg))
         self.semantic = build_semantic_map(cfg, self.dataset.camera, self.system)
         mode = cfg.loops.graph_mode
@@ -159,91 +212,210 @@ class Pipeline:
         return t_tracked, poses
 
     def run(self, progress: bool = True) -> RunSummary:
+        """Process the frames, writing results as they come; returns the summary.
+
+        A finished, failed or interrupted run returns its summary (``status`` says which); an
+        exception is re-raised after the crash record is written (status "crashed", a note on the
+        exception names the results folder).
+        """
         cfg, ds = self.cfg, self.dataset
         run_dir = make_run_dir(cfg.output.out_dir, ds.loader_name, ds.sequence or None)
         writer = ResultsWriter(run_dir)
         self._writer = writer
-        writer.write_config(dump_config(cfg))
         summary = RunSummary(run_dir)
-        gt = None
-        if ds.gt_poses is not None:
-            gt = ds.gt_poses[self.indices.start:self.indices.stop]
-            writer.write_gt(ds.timestamps_s[self.indices.start:self.indices.stop], gt)
+        try:
+            writer.write_config(dump_config(cfg))
+            if ds.gt_poses is not None:
+                gt = ds.gt_poses[self.indices.start:self.indices.stop]
+                writer.write_gt(ds.timestamps_s[self.indices.start:self.indices.stop], gt)
+            writer.metrics(self._live_metrics(summary))
+        except BaseException:
+            writer.close()
+            raise
+        gt = None if ds.gt_poses is None else ds.gt_poses[self.indices.start:self.indices.stop]
         log.info("run %s on %s, frames %d..%d, depth %s", run_dir, ds.description, self.indices.start, self.indices.stop - 1, cfg.slam.depth.source)
-        self.viewer.start(ds.camera, gt)
         totals: dict[str, float] = {}
         t_start = time.perf_counter()
-        bar = _progress(progress, len(self.indices))
-        try:
-            for i in self.indices:
-                t0 = time.perf_counter()
-                frame = ds[i]
-                t_load = (time.perf_counter() - t0) * 1000.0
-                result, depth = self.system.process(frame)
-                self.backend.add_frame(result)
-                kfs = self.system.keyframes
-                t_out = time.perf_counter()
-                if result.keyframe_id is not None:
-                    writer.keyframe(kfs[result.keyframe_id])
-                    if result.keyframe_id % cfg.output.map_every_n_keyframes == 0:
-                        writer.map_points(self.system.frontend.map)
-                        if self.semantic is not None:
-                            self.semantic.write(writer.dir)
-                self.trajectory.append((i, result.timestamp_s, result.T_world_cam))
-                t_out = (time.perf_counter() - t_out) * 1000.0
-                total = (time.perf_counter() - t0) * 1000.0
-                writer.frame(result, total)
-                for k, v in {"load": t_load, **result.timings_ms, "output": t_out, "total": total}.items():
-                    totals[k] = totals.get(k, 0.0) + v
-                summary.n_frames += 1
-                summary.n_lost += result.state == "LOST"
-                self.viewer.update(frame, result, depth, self)
-                if bar is not None:
-                    bar.step(result, len(kfs), self.system.frontend.map.n_alive)
-        except KeyboardInterrupt:
-            summary.interrupted = True
-            log.warning("interrupted after %d frames; writing what was computed", summary.n_frames)
-        finally:
+        bar = None
+        error: BaseException | None = None
+        with _StopRequest() as stop:
+            try:
+                self.viewer.start(ds.camera, gt)
+                bar = _progress(progress, len(self.indices))
+                t_flush = time.perf_counter()
+                kf_flushed = 0
+                for i in self.indices:
+                    if stop.signum is not None:
+                        break
+                    t0 = time.perf_counter()
+                    frame = ds[i]
+                    t_load = (time.perf_counter() - t0) * 1000.0
+                    result, depth = self.system.process(frame)
+                    self.backend.add_frame(result)
+                    kfs = self.system.keyframes
+                    t_out = time.perf_counter()
+                    self.trajectory.append((i, result.timestamp_s, result.T_world_cam))
+                    # The frame's row first, then its keyframe: keyframes.csv never runs ahead of the poses.
+                    writer.frame(result, (time.perf_counter() - t0) * 1000.0)
+                    if result.keyframe_id is not None:
+                        writer.keyframe(kfs[result.keyframe_id])
+                        if result.keyframe_id % cfg.output.map_every_n_keyframes == 0:
+                            self._write_maps(writer)
+                            kf_flushed, t_flush = len(kfs), time.perf_counter()
+                    summary.n_frames += 1
+                    summary.n_lost += result.state == "LOST"
+                    summary.n_before_init += result.state == "WAIT"
+                    if summary.n_frames == 1:
+                        point_latest(run_dir)
+                    if time.perf_counter() - t_flush > cfg.output.status_every_s:
+                        # A killed run (kill -9) keeps a map and a status at most this old.
+                        if len(kfs) > kf_flushed:
+                            self._write_maps(writer)
+                            kf_flushed = len(kfs)
+                        writer.metrics(self._live_metrics(summary))
+                        t_flush = time.perf_counter()
+                    t_out = (time.perf_counter() - t_out) * 1000.0
+                    total = (time.perf_counter() - t0) * 1000.0
+                    for k, v in {"load": t_load, **result.timings_ms, "output": t_out, "total": total}.items():
+                        totals[k] = totals.get(k, 0.0) + v
+                    self.viewer.update(frame, result, depth, self)
+                    if bar is not None:
+                        bar.step(result, len(kfs), self.system.frontend.map.n_alive)
+            except KeyboardInterrupt:
+                stop.signum = signal.SIGINT
+            except BaseException as e:  # noqa: BLE001 (recorded, then re-raised)
+                error = e
+            if error is None and stop.signum is not None:
+                summary.status, summary.signal = "interrupted", signal.Signals(stop.signum).name
+                log.warning("interrupted (%s) after %d frames; writing what was computed", summary.signal, summary.n_frames)
+            elif error is not None:
+                summary.status, summary.error = "crashed", _one_line(error)
             if bar is not None:
                 bar.close()
-            self._finish(writer, summary, totals, time.perf_counter() - t_start)
-            self.viewer.close()
+            error = self._finish(writer, summary, totals, time.perf_counter() - t_start, error)
+            try:
+                self.viewer.close()
+            except Exception as e:  # noqa: BLE001 (the results are written; the viewer is not worth a crash)
+                log.warning("viewer: %s", _one_line(e))
+        if error is not None:
+            error.add_note(f"the run stopped after {summary.n_frames} frames; partial results in {run_dir} (status crashed)")
+            raise error
         return summary
 
-    def _finish(self, writer: ResultsWriter, summary: RunSummary, totals: dict, wall_s: float) -> None:
-        """Rewrite poses with keyframe corrections, write the map and the metrics."""
+    def _write_maps(self, writer: ResultsWriter) -> None:
+        writer.map_points(self.system.frontend.map)
+        if self.semantic is not None:
+            self.semantic.write(writer.dir)
+
+    def _live_metrics(self, summary: RunSummary) -> dict:
+        """The counts so far, as ``metrics.json`` holds them while the run goes."""
+        return {"status": summary.status, "signal": summary.signal, "error": summary.error,
+                "interrupted": summary.interrupted, "frames": summary.n_frames,
+                "frames_planned": len(self.indices), "frames_tracked": summary.n_tracked,
+                "frames_before_init": summary.n_before_init, "lost_frames": summary.n_lost,
+                "keyframes": len(self.system.keyframes), "map_points": self.system.frontend.map.n_alive}
+
+    def _judge(self, summary: RunSummary) -> None:
+        """A run that ran to the end but never initialised or tracked too little is "failed"."""
+        n, cfg = summary.n_frames, self.cfg
+        if summary.status != "finished" or n == 0:
+            return
+        counts = f"{summary.n_before_init} before initialisation, {summary.n_lost} lost"
+        if summary.n_keyframes == 0:
+            need = cfg.slam.frontend.min_init_points
+            summary.status = "failed"
+            summary.error = (f"tracking never started: none of the {n} frames had the {need} keypoints with valid "
+                             f"{cfg.slam.depth.source} depth a map needs (uniform, dark or depthless images?)")
+        elif summary.n_tracked < cfg.min_tracked_fraction * n:
+            summary.status = "failed"
+            summary.error = (f"tracked only {summary.n_tracked} of {n} frames ({100.0 * summary.n_tracked / n:.0f} %; "
+                             f"{counts}), under min_tracked_fraction {cfg.min_tracked_fraction}")
+
+    def _finish(self, writer: ResultsWriter, summary: RunSummary, totals: dict, wall_s: float,
+                error: BaseException | None) -> BaseException | None:
+        """Rewrite poses with keyframe corrections, write the map and the metrics with the run's status.
+
+        Returns the error that stopped the run, or the first one met here (a full disk), else None.
+        """
         sysm = self.system
         summary.n_keyframes = len(sysm.keyframes)
         summary.n_map_points = sysm.frontend.map.n_alive
         summary.fps = summary.n_frames / wall_s if wall_s > 0 else 0.0
         summary.timings_ms = {k: v / max(summary.n_frames, 1) for k, v in totals.items()}
-        if summary.n_frames:
-            ts, poses = self.final_poses()
-            writer.poses.rewrite(ts, poses)
-            writer.rewrite_keyframes(sysm.keyframes)
-            writer.map_points(sysm.frontend.map)
-            metrics = {
-                "frames": summary.n_frames, "keyframes": summary.n_keyframes, "map_points": summary.n_map_points,
-                "lost_frames": summary.n_lost, "fps": summary.fps, "interrupted": summary.interrupted,
-                "timings_ms_per_frame": summary.timings_ms,
-            }
-            ds = self.dataset
-            if ds.gt_poses is not None and summary.n_frames >= 3:
-                sl = slice(self.indices.start, self.indices.start + summary.n_frames)
-                try:
-                    metrics["trajectory"] = evaluate(ts, poses, ds.timestamps_s[sl], ds.gt_poses[sl])
-                    if self.backend.n_corrections:
-                        t_tr, P_tr = self.tracked_poses()
-                        metrics["trajectory_before_loops"] = evaluate(t_tr, P_tr, ds.timestamps_s[sl], ds.gt_poses[sl])
-                except SemslamError as e:
-                    log.warning("evaluation failed: %s", e)
-            metrics["loops"] = self.backend.summary()
-            if self.semantic is not None:
-                self.semantic.write(writer.dir)
-                metrics["semantic"] = self.semantic.summary()
+        if summary.status == "running":
+            summary.status = "finished"
+        self._judge(summary)
+        if error is not None:
+            writer.log_to_file(logging.ERROR, f"run crashed after {summary.n_frames} frames: {summary.error}")
+            if not isinstance(error, SemslamError):
+                import traceback
+
+                writer.log_to_file(logging.ERROR, "".join(traceback.format_exception(error)).rstrip())
+        elif summary.status == "failed":
+            writer.log_to_file(logging.ERROR, f"run failed: {summary.error}")
+        metrics = self._live_metrics(summary)
+        try:
+            self._final_outputs(writer, summary, metrics)
+        except (OutputError, OSError) as e:
+            # Disk full or gone read-only while finishing: say so in the status if that still can be written.
+            if error is None:
+                error = e if isinstance(e, OutputError) else OutputError(_one_line(e))
+                summary.status, summary.error = "crashed", _one_line(error)
+                writer.log_to_file(logging.ERROR, f"run crashed while writing its results: {summary.error}")
+            metrics.update(self._live_metrics(summary))
+        try:
             summary.metrics = metrics
             writer.metrics(metrics)
+        except OutputError as e:
+            log.debug("metrics.json not written: %s", e)
         writer.close()
+        return error
+
+    def _final_outputs(self, writer: ResultsWriter, summary: RunSummary, metrics: dict) -> None:
+        sysm = self.system
+        metrics.update({"fps": summary.fps, "timings_ms_per_frame": summary.timings_ms})
+        if not summary.n_frames:
+            return
+        ts, poses = self.final_poses()
+        writer.poses.rewrite(ts, poses)
+        recorded = {i for i, _, _ in self.trajectory}
+        writer.rewrite_keyframes([kf for kf in sysm.keyframes if kf.frame_index in recorded])
+        writer.map_points(sysm.frontend.map)
+        ds = self.dataset
+        if ds.gt_poses is not None and summary.n_frames >= 3:
+            sl = slice(self.indices.start, self.indices.start + summary.n_frames)
+            try:
+                metrics["trajectory"] = evaluate(ts, poses, ds.timestamps_s[sl], ds.gt_poses[sl])
+                if self.backend.n_corrections:
+                    t_tr, P_tr = self.tracked_poses()
+                    metrics["trajectory_before_loops"] = evaluate(t_tr, P_tr, ds.timestamps_s[sl], ds.gt_poses[sl])
+            except SemslamError as e:
+                log.warning("evaluation failed: %s", e)
+        metrics["loops"] = self.backend.summary()
+        if self.semantic is not None:
+            self.semantic.write(writer.dir)
+            metrics["semantic"] = self.semantic.summary()
+
+
+def _one_line(e: BaseException) -> str:
+    """The exception as one line: its message (its type too when it is not one of ours)."""
+    text = " ".join(str(e).split()) or type(e).__name__
+    return text if isinstance(e, SemslamError) else f"{type(e).__name__}: {text}"
+
+
+def _check_depth_source(cfg: RunConfig, ds: Dataset) -> None:
+    """Refuse a depth source the dataset cannot feed, naming the ones it can."""
+    src = cfg.slam.depth.source
+    can = [f"--depth {s}" for s, ok in (("sensor", ds.has_depth), ("stereo", ds.has_stereo)) if ok]
+    others = f"; this dataset also works with {' or '.join(can)}" if can else ""
+    if src == "net" and not cfg.slam.depth.weights:
+        raise DepthError(f"--depth net needs --depth-weights PATH (a checkpoint of `semslam train depth`){others}")
+    if src == "sensor" and not ds.has_depth:
+        alt = " or ".join(can + ["--depth net --depth-weights PATH"])
+        raise DepthError(f"{ds.loader_name}: the dataset has no depth sensor; use {alt}")
+    if src == "stereo" and not ds.has_stereo:
+        alt = " or ".join(can + ["--depth net --depth-weights PATH"])
+        raise DepthError(f"{ds.loader_name}: the dataset has no rectified stereo pair; use {alt}")
 
 
 class _Bar:

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import time
 from pathlib import Path
 
@@ -36,6 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from maps.object_pose import ObjectPose, load_model_points, register_to_model
 from maps.objects import ObjectInstance, ObjectMap, ObjectsConfig, estimate_floor, estimate_up
 from slam.detection import Detections, Detector, detect_frame
+from slam.files import atomic_savez, atomic_write_text
 from slam.frontend import Keyframe, MapPoints
 from slam.geometry import inv_se3, transform
 from slam.labels import BACKGROUND, canonical_name, resolve_classes
@@ -468,12 +468,8 @@ def _dominant_depth(uv: np.ndarray, z: np.ndarray, box: np.ndarray, bandwidth: f
 
 
 def _atomic_npz(path: Path, **arrays) -> None:
-    tmp = path.with_name(path.stem + ".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
+    atomic_savez(path, **arrays)
 
 
 def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write_text(path, text)

@@ -12,7 +12,7 @@ import logging
 from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from slam.errors import DepthError
 from slam.types import Camera, Frame
@@ -59,6 +59,12 @@ class DepthConfig(BaseModel):
     """SGBM matching block size in pixels (odd)."""
     sgbm_downscale: int = Field(1, ge=1, le=4)
     """Run SGBM on images downscaled by this integer factor (faster, coarser)."""
+
+    @model_validator(mode="after")
+    def _depth_range(self) -> "DepthConfig":
+        if self.min_depth_m >= self.max_depth_m:
+            raise ValueError(f"min_depth_m ({self.min_depth_m}) must be below max_depth_m ({self.max_depth_m})")
+        return self
 
 
 def validate_depth(depth_m: np.ndarray, min_depth_m: float, max_depth_m: float) -> np.ndarray:

@@ -38,3 +38,7 @@ class DetectorError(SemslamError):
 
 class ExportError(SemslamError):
     """A results folder cannot be exported (missing files, unknown format, unreadable map)."""
+
+
+class OutputError(SemslamError):
+    """A results folder, output file or viewer recording cannot be created or written (read-only, full, not a folder)."""

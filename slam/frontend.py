@@ -179,6 +179,8 @@ class Frontend:
             result = self._relocalize(feats)
             timings["relocalize"] = _ms(t0)
             state = "RELOCALIZED"
+            if result is not None:
+                log.info("frame %d: relocalised with %d inliers", index, len(result[1]))
         if result is None:
             return self._lost(index, timestamp_s, rgb, feats, T_pred, timings)
 
@@ -323,7 +325,6 @@ class Frontend:
         T_cw, keep = self._refine_robust(rvec_tvec_to_T(rvec, tvec), pt[inl], feats, kp[inl])
         if keep.sum() < cfg.min_inliers:
             return None
-        log.info("relocalised with %d inliers", int(keep.sum()))
         return inv_se3(T_cw), _Matches(kp[inl][keep], pt[inl][keep]), len(kp)
 
     def _lost(self, index, timestamp_s, rgb, feats, T_pred, timings) -> FrameResult:
@@ -345,8 +346,8 @@ class Frontend:
             state = "LOST" if self.keyframes else "WAIT"
             return FrameResult(index, timestamp_s, T_world_cam, state, 0, 0, feats.uv, np.zeros(len(feats), bool), timings_ms=timings)
         if new_map:
-            # The old local map could not be recovered: retire it so the new one is not confused by it.
-            self.map.alive[:] = False
+            # The old local map could not be recovered. Its points stay alive for the outputs; the
+            # new map's covisibility window (the local map) never reaches them, so tracking ignores them.
             log.warning("frame %d: starting a new map after %d lost frames", index, self._lost_count)
         self._T_last = T_world_cam
         self._velocity = np.eye(4)

@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 from pathlib import Path
-from typing import IO, Literal, Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from slam.errors import EvaluationError
+from slam.files import AppendFile, atomic_write_text
 
 AlignMode = Literal["se3", "sim3", "none"]
 DeltaUnit = Literal["frames", "m"]
@@ -58,16 +58,7 @@ def _atomic_write_text(path: Path, text: str) -> None:
     # Write next to the target and rename, so a reader never sees half a file.
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    atomic_write_text(path, text)
 
 
 def _read_rows(path: Path, n_values: int, kind: str) -> tuple[np.ndarray, list[int]]:
@@ -76,7 +67,9 @@ def _read_rows(path: Path, n_values: int, kind: str) -> tuple[np.ndarray, list[i
     try:
         text = path.read_text()
     except OSError as e:
-        raise EvaluationError(f"cannot read {kind} trajectory {path}: {e.strerror or e}") from e
+        raise EvaluationError(f"cannot read {kind} trajectory {path}: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise EvaluationError(f"{path}: not a text file; expected a {kind} trajectory") from None
     rows: list[list[float]] = []
     line_numbers: list[int] = []
     for number, line in enumerate(text.splitlines(), start=1):
@@ -158,8 +151,8 @@ class TrajectoryWriter:
     def __init__(self, path_tum: str | os.PathLike | None, path_kitti: str | os.PathLike | None):
         self.path_tum = Path(path_tum) if path_tum is not None else None
         self.path_kitti = Path(path_kitti) if path_kitti is not None else None
-        self._tum: IO[str] | None = None
-        self._kitti: IO[str] | None = None
+        self._tum: AppendFile | None = None
+        self._kitti: AppendFile | None = None
         self.rewrite(np.zeros(0), np.zeros((0, 4, 4)))
 
     def append(self, t: float, T_world_cam: np.ndarray) -> None:
@@ -169,20 +162,18 @@ class TrajectoryWriter:
             raise EvaluationError(f"pose must have shape (4, 4), got {T.shape}")
         if self._tum is not None:
             self._tum.write(_tum_line(float(t), T))
-            self._tum.flush()
         if self._kitti is not None:
             self._kitti.write(_kitti_line(T))
-            self._kitti.flush()
 
     def rewrite(self, timestamps_s: np.ndarray, poses: np.ndarray) -> None:
         """Replace both files by this whole trajectory (atomic: tmp file + os.replace)."""
         self.close()
         if self.path_tum is not None:
             write_tum(self.path_tum, timestamps_s, poses)
-            self._tum = open(self.path_tum, "a")
+            self._tum = AppendFile(self.path_tum, "a")
         if self.path_kitti is not None:
             write_kitti(self.path_kitti, poses)
-            self._kitti = open(self.path_kitti, "a")
+            self._kitti = AppendFile(self.path_kitti, "a")
 
     def close(self) -> None:
         for f in (self._tum, self._kitti):
