@@ -133,6 +133,6 @@ def test_video_errors(tmp_path: Path):
 
 def test_video_size_mismatch(tmp_path: Path):
     video = make_video(tmp_path / "clip.avi", n=2)
-    ds = build_dataset("video", video, camera=write_camera(tmp_path / "small.yaml", 32, 24))
-    with pytest.raises(DatasetError, match="clip.avi: image is 64x48, expected 32x24"):
-        ds[0]
+    # The camera file is what disagrees with the video, so it is the one named.
+    with pytest.raises(DatasetError, match=r"small.yaml: camera is 32x24, but the images are 64x48 \(.*clip.avi\)"):
+        build_dataset("video", video, camera=write_camera(tmp_path / "small.yaml", 32, 24))

@@ -102,10 +102,9 @@ def test_camera_presets_guessed_from_folder_name(tmp_path: Path):
 
 
 def test_default_camera_for_unknown_folder_name(tum_dir: Path):
-    ds = build_dataset("tum", tum_dir)
-    assert (ds.camera.fx, ds.camera.cx, ds.camera.cy) == (525.0, 319.5, 239.5)
-    with pytest.raises(DatasetError, match=r"\.png: image is 16x12, expected 640x480"):
-        ds[0]
+    # The 640x480 default preset is guessed, and it is the preset, not the 16x12 image, that is blamed.
+    with pytest.raises(DatasetError, match=r"TUM camera preset 'default': camera is 640x480, but the images are 16x12"):
+        build_dataset("tum", tum_dir)
 
 
 def test_sequence_inside_root(tum_dir: Path, tmp_path: Path):

@@ -59,7 +59,47 @@ def build_dataset(name: str, path: str | Path | None, sequence: str | None = Non
         if unknown:
             allowed = [k for k in params if k not in ("self", "path", "sequence")]
             raise DatasetError(f"dataset {name!r}: unknown option(s) {', '.join(unknown)}; expected {', '.join(allowed) or 'none'}")
-    return cls(path, sequence=sequence, **options)
+    return cls(path, sequence=sequence, **_typed_options(name, cls, options))
+
+
+def _typed_options(name: str, cls: type, options: dict) -> dict:
+    """``options`` checked against the loader's annotations (``color: bool``, ``fps: float``, ...).
+
+    Numbers stay numbers (a bool is not one), booleans are true/false; paths and names are strings.
+    """
+    import typing
+
+    hints = typing.get_type_hints(cls.__init__)
+    out = {}
+    for key, value in options.items():
+        kinds = set(typing.get_args(hints[key]) or (hints[key],)) if key in hints else set()
+        out[key] = value
+        if not kinds or value is None and type(None) in kinds:
+            continue
+        if bool in kinds:
+            if not isinstance(value, bool):
+                raise DatasetError(f"dataset {name!r}: option {key}={value!r}: expected true or false")
+        elif kinds & {int, float}:
+            if isinstance(value, str) and (str in kinds or Path in kinds):
+                continue
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool) and np.isfinite(value)
+            if not ok or (float not in kinds and not float(value).is_integer()):
+                want = "a finite number" if float in kinds else "a whole number"
+                raise DatasetError(f"dataset {name!r}: option {key}={value!r}: expected {want}")
+            out[key] = float(value) if float in kinds else int(value)
+        elif kinds & {str, Path} and not isinstance(value, (str, Path)):
+            raise DatasetError(f"dataset {name!r}: option {key}={value!r}: expected a name or a path")
+    return out
+
+
+def read_text_file(path: Path, what: str) -> str:
+    """The text of ``path``, raising ``DatasetError`` naming it when it is missing, unreadable or binary."""
+    try:
+        return Path(path).read_text()
+    except UnicodeDecodeError:
+        raise DatasetError(f"{path}: not a text file; expected {what}") from None
+    except OSError as e:
+        raise DatasetError(f"{path}: cannot read ({e.strerror or e}); expected {what}") from None
 
 
 class Dataset(ABC):
@@ -119,14 +159,24 @@ def read_image_rgb(path: Path) -> np.ndarray:
         raise DatasetError(f"{path}: cannot read image (missing, empty or not an image file)")
     if img.dtype != np.uint8:
         if img.dtype == np.uint16:
-            img = (img >> 8).astype(np.uint8)
+            img = (img >> _shift_to_8bit(img)).astype(np.uint8)
         else:
-            raise DatasetError(f"{path}: unsupported image dtype {img.dtype}; expected 8-bit")
+            raise DatasetError(f"{path}: unsupported image dtype {img.dtype}; expected 8-bit or 16-bit")
     if img.ndim == 2:
         return np.repeat(img[:, :, None], 3, axis=2)
     if img.shape[2] == 4:
         img = img[:, :, :3]
     return np.ascontiguousarray(img[:, :, ::-1])
+
+
+def _shift_to_8bit(img: np.ndarray) -> int:
+    """Right shift taking a 16-bit image to 8 bits: by the bit depth its values use (10, 12, 14 or 16),
+    so 12-bit data in a 16-bit PNG is not read as near-black."""
+    top = int(img.max()) if img.size else 0
+    for bits in (10, 12, 14):
+        if top < 1 << bits:
+            return bits - 8
+    return 8
 
 
 def check_image_size(img: np.ndarray, camera: Camera, path: Path) -> None:
@@ -160,7 +210,7 @@ def load_camera_yaml(path: str | Path) -> Camera:
     if not p.is_file():
         raise DatasetError(f"{p}: camera file not found; expected a YAML file with fx, fy, cx, cy, width, height")
     try:
-        data = yaml.safe_load(p.read_text())
+        data = yaml.safe_load(read_text_file(p, "a camera YAML file"))
     except yaml.YAMLError as e:
         raise DatasetError(f"{p}: camera file does not parse as YAML ({str(e).splitlines()[0]})") from None
     if not isinstance(data, dict):
@@ -170,22 +220,58 @@ def load_camera_yaml(path: str | Path) -> Camera:
     missing = [k for k in required if k not in data]
     if missing:
         raise DatasetError(f"{p}: camera file lacks {', '.join(missing)}; expected fx, fy, cx, cy, width, height")
-    unknown = sorted(set(data) - allowed)
+    unknown = sorted(map(str, set(data) - allowed))
     if unknown:
         raise DatasetError(f"{p}: unknown camera keys {', '.join(unknown)}; allowed: {', '.join(sorted(allowed))}")
-    try:
-        fx, fy, cx, cy = (float(data[k]) for k in ("fx", "fy", "cx", "cy"))
-        w, h = int(data["width"]), int(data["height"])
-        dist = np.asarray(data.get("dist") or [0, 0, 0, 0, 0], dtype=np.float64).reshape(-1)
-        baseline = None if data.get("baseline_m") is None else float(data["baseline_m"])
-    except (TypeError, ValueError) as e:
-        raise DatasetError(f"{p}: camera values must be numbers ({e})") from None
-    if not (fx > 0 and fy > 0 and w > 0 and h > 0 and np.all(np.isfinite([fx, fy, cx, cy]))):
-        raise DatasetError(f"{p}: camera needs positive finite fx, fy, width, height (got fx={fx}, fy={fy}, {w}x{h})")
+
+    def number(key: str, value, what: str = "a finite number") -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
+            raise DatasetError(f"{p}: {key}: {value!r} is not {what}")
+        return float(value)
+
+    fx, fy, cx, cy = (number(k, data[k]) for k in ("fx", "fy", "cx", "cy"))
+    for k in ("fx", "fy"):
+        if not number(k, data[k]) > 0:
+            raise DatasetError(f"{p}: {k}: {data[k]!r}; expected a focal length in pixels > 0")
+    w, h = (number(k, data[k], "a whole number of pixels") for k in ("width", "height"))
+    for k, v in (("width", w), ("height", h)):
+        if not (v.is_integer() and v > 0):
+            raise DatasetError(f"{p}: {k}: {data[k]!r}; expected a whole number of pixels > 0")
+    w, h = int(w), int(h)
+    for k, v, n in (("cx", cx, w), ("cy", cy, h)):
+        if not -n <= v <= 2 * n:
+            raise DatasetError(f"{p}: {k}: {data[k]!r} is far outside the {w}x{h} image; expected a principal point in pixels")
+    raw_dist = data.get("dist")
+    if raw_dist is None:
+        raw_dist = [0, 0, 0, 0, 0]
+    if not isinstance(raw_dist, list):
+        raise DatasetError(f"{p}: dist: {raw_dist!r}; expected a list of distortion coefficients [k1, k2, p1, p2, k3]")
+    dist = np.array([number("dist", v) for v in raw_dist], dtype=np.float64)
     if dist.size not in (4, 5, 8, 12, 14):
         raise DatasetError(f"{p}: dist has {dist.size} coefficients; expected 4, 5, 8, 12 or 14")
+    baseline = None
+    if data.get("baseline_m") is not None:
+        baseline = number("baseline_m", data["baseline_m"])
+        if not baseline > 0:
+            raise DatasetError(f"{p}: baseline_m: {data['baseline_m']!r}; expected the stereo baseline in metres > 0 "
+                               "(the right camera at +x), or leave it out for a mono camera")
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
     return Camera(K=K, width=w, height=h, dist=dist, baseline_m=baseline)
+
+
+def check_camera_matches(img: np.ndarray, camera: Camera, image_path: Path, camera_source: str | Path) -> None:
+    """Raise ``DatasetError`` blaming the camera file when the first image does not have its size."""
+    h, w = img.shape[:2]
+    if (w, h) != (camera.width, camera.height):
+        raise DatasetError(f"{camera_source}: camera is {camera.width}x{camera.height}, but the images are {w}x{h} "
+                           f"({image_path}); expected the camera file to describe these images")
+
+
+def is_rotation(R: np.ndarray, tol: float = 1e-3) -> bool:
+    """True when ``R`` (3, 3) is finite, orthonormal within ``tol`` and has determinant +1."""
+    R = np.asarray(R, dtype=np.float64)
+    return bool(R.shape == (3, 3) and np.all(np.isfinite(R)) and np.abs(R @ R.T - np.eye(3)).max() < tol
+                and abs(np.linalg.det(R) - 1.0) < tol)
 
 
 def natural_key(name: str) -> tuple:
@@ -203,7 +289,7 @@ def list_images(folder: Path, suffixes: tuple[str, ...] = IMAGE_SUFFIXES) -> lis
 def read_times(path: Path) -> np.ndarray:
     """A timestamps file, one time in seconds per non-empty line (first field), as (N,) float64."""
     values = []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(read_text_file(path, "one timestamp in seconds per line").splitlines(), start=1):
         if not line.strip():
             continue
         try:
@@ -241,10 +327,7 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     file has one) keeps its first pose with a warning; a decreasing one raises ``DatasetError``.
     """
     rows: list[list[float]] = []
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise DatasetError(f"{path}: cannot read trajectory file ({e.strerror})") from None
+    text = read_text_file(path, "a TUM trajectory 'timestamp tx ty tz qx qy qz qw'")
     for n, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):

@@ -25,8 +25,10 @@ from slam.datasets.base import (
     check_image_size,
     check_timestamps,
     interpolate_poses,
+    is_rotation,
     poses_from_tum_rows,
     read_image_rgb,
+    read_text_file,
     read_tum_trajectory,
     register_dataset,
     require_dir,
@@ -46,7 +48,7 @@ def read_sensor_yaml(path: Path) -> tuple[Camera, np.ndarray]:
 
     if not path.is_file():
         raise DatasetError(f"{path}: camera sensor file not found; expected intrinsics, distortion_coefficients, resolution, T_BS")
-    lines = path.read_text().splitlines()
+    lines = read_text_file(path, "an ASL sensor.yaml").splitlines()
     if lines and lines[0].startswith("%YAML"):
         lines = lines[1:]
     try:
@@ -69,6 +71,10 @@ def read_sensor_yaml(path: Path) -> tuple[Camera, np.ndarray]:
                            "distortion_coefficients [k1, k2, p1, p2], resolution [w, h], T_BS {rows: 4, cols: 4, data: [16]}") from None
     if dist.size not in (4, 5):
         raise DatasetError(f"{path}: distortion_coefficients has {dist.size} values; expected 4 (k1 k2 p1 p2) or 5")
+    if not (fu > 0 and fv > 0 and w > 0 and h > 0 and np.all(np.isfinite([fu, fv, cu, cv])) and np.all(np.isfinite(dist))):
+        raise DatasetError(f"{path}: intrinsics {[fu, fv, cu, cv]} / resolution {[w, h]}; expected finite fu, fv > 0 and a positive size")
+    if not (np.all(np.isfinite(T_bs)) and is_rotation(T_bs[:3, :3])):
+        raise DatasetError(f"{path}: T_BS is not a rigid transform (its top-left 3x3 must be a rotation)")
     K = np.array([[fu, 0, cu], [0, fv, cv], [0, 0, 1]], dtype=np.float64)
     return Camera(K=K, width=w, height=h, dist=dist), T_bs
 
@@ -79,7 +85,7 @@ def read_asl_csv(path: Path) -> tuple[np.ndarray, list[str]]:
         raise DatasetError(f"{path}: not found; expected '#timestamp [ns],filename' lines")
     stamps: list[int] = []
     names: list[str] = []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(read_text_file(path, "'#timestamp [ns],filename' lines").splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue

@@ -9,6 +9,7 @@ import numpy as np
 
 from slam.datasets.base import (
     Dataset,
+    check_camera_matches,
     check_image_size,
     check_timestamps,
     list_images,
@@ -40,15 +41,17 @@ class ImageFolder(Dataset):
         self._files = list_images(folder)
         if not self._files:
             raise DatasetError(f"{folder}: no images (.png, .jpg, .jpeg, .bmp, .ppm, .pgm, .tif)")
-        self.camera = load_camera_yaml(folder / "camera.yaml" if camera is None else camera)
+        cam_path = folder / "camera.yaml" if camera is None else Path(camera)
+        self.camera = load_camera_yaml(cam_path)
+        check_camera_matches(read_image_rgb(self._files[0]), self.camera, self._files[0], cam_path)
         times_path = folder / "timestamps.txt"
         if times_path.is_file():
             t = read_times(times_path)
             if len(t) != len(self._files):
                 raise DatasetError(f"{times_path}: {len(t)} timestamps for {len(self._files)} images; expected one per image")
         else:
-            if not fps > 0:
-                raise DatasetError(f"{folder}: fps must be positive, got {fps}")
+            if not 0 < fps < float("inf"):
+                raise DatasetError(f"{folder}: option fps={fps}; expected a frame rate in Hz > 0")
             t = np.arange(len(self._files)) / float(fps)
         self.timestamps_s = check_timestamps(t, times_path)
         self.gt_poses = None

@@ -24,7 +24,9 @@ from slam.datasets.base import (
     Dataset,
     check_image_size,
     check_timestamps,
+    is_rotation,
     read_image_rgb,
+    read_text_file,
     read_times,
     register_dataset,
     require_dir,
@@ -44,7 +46,7 @@ def read_kitti_calib(path: Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise DatasetError(f"{path}: calibration file not found; expected lines 'P0: <12 numbers>' ...")
     calib: dict[str, np.ndarray] = {}
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(read_text_file(path, "lines 'P0: <12 numbers>'").splitlines(), start=1):
         if not line.strip():
             continue
         key, sep, rest = line.partition(":")
@@ -64,17 +66,22 @@ def read_kitti_calib(path: Path) -> dict[str, np.ndarray]:
 
 
 def read_kitti_poses(path: Path) -> np.ndarray:
-    """Read a KITTI pose file (one 3x4 row-major matrix per line) as (N, 4, 4) float64."""
+    """Read a KITTI pose file (one 3x4 row-major matrix per line) as (N, 4, 4) float64.
+
+    Every line must be finite and its left 3x3 a rotation (orthonormal, determinant +1).
+    """
     rows = []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(read_text_file(path, "one 3x4 row-major pose per line").splitlines(), start=1):
         if not line.strip():
             continue
         try:
             values = [float(v) for v in line.split()]
         except ValueError:
             values = []
-        if len(values) != 12:
-            raise DatasetError(f"{path}: line {n} must hold 12 numbers (a 3x4 row-major pose), got {line.strip()[:60]!r}")
+        if len(values) != 12 or not np.all(np.isfinite(values)):
+            raise DatasetError(f"{path}: line {n} must hold 12 numbers, all finite (a 3x4 row-major pose), got {line.strip()[:60]!r}")
+        if not is_rotation(np.asarray(values).reshape(3, 4)[:, :3]):
+            raise DatasetError(f"{path}: line {n} is not a rigid pose: its left 3x3 is not a rotation (orthonormal, det +1)")
         rows.append(values)
     T = np.tile(np.eye(4), (len(rows), 1, 1))
     if rows:
@@ -129,7 +136,11 @@ class KittiOdometry(Dataset):
         if p_left not in calib:
             raise DatasetError(f"{calib_path}: no {p_left} line; expected 'P{p_left[1]}: <12 numbers>' for {left_name}")
         K = calib[p_left][:, :3].copy()
+        if K[2, 2] == 0 or not np.all(np.isfinite(K / K[2, 2])):
+            raise DatasetError(f"{calib_path}: {p_left} is not a projection matrix (its [2, 2] is 0); expected 'fx 0 cx tx 0 fy cy ty 0 0 1 tz'")
         K /= K[2, 2]
+        if not (K[0, 0] > 0 and K[1, 1] > 0):
+            raise DatasetError(f"{calib_path}: {p_left} has focal lengths fx={K[0, 0]:g}, fy={K[1, 1]:g}; expected both > 0 pixels")
         t_left = _offset(calib[p_left], K)
         self._right: list[Path] | None = None
         baseline = None

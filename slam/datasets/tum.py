@@ -14,12 +14,14 @@ import numpy as np
 
 from slam.datasets.base import (
     Dataset,
+    check_camera_matches,
     check_image_size,
     check_timestamps,
     interpolate_poses,
     load_camera_yaml,
     nearest_index,
     read_image_rgb,
+    read_text_file,
     read_tum_trajectory,
     register_dataset,
     require_dir,
@@ -67,7 +69,7 @@ def read_tum_list(path: Path) -> tuple[np.ndarray, list[str]]:
     """
     times: list[float] = []
     names: list[str] = []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(read_text_file(path, "lines 'timestamp filename'").splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -118,6 +120,9 @@ class TumRgbd(Dataset):
         gt_max_gap_s: float = 0.1,
     ):
         root = require_dir(path, "a TUM RGB-D sequence folder with rgb.txt")
+        for key, v in (("max_dt_s", max_dt_s), ("gt_max_gap_s", gt_max_gap_s)):
+            if not 0 <= v < float("inf"):
+                raise DatasetError(f"tum: option {key}={v}; expected seconds >= 0")
         if sequence is not None and (root / sequence / "rgb.txt").is_file():
             root = root / sequence
         self.root = root
@@ -171,6 +176,8 @@ class TumRgbd(Dataset):
             if cam_path.suffix.lower() not in (".yaml", ".yml") and not cam_path.exists():
                 raise DatasetError(f"unknown TUM camera {name!r}; expected one of {', '.join(TUM_INTRINSICS)} or a camera YAML path")
             self.camera = load_camera_yaml(cam_path)
+        source = f"TUM camera preset {name!r}" if name in TUM_INTRINSICS else cam_path
+        check_camera_matches(read_image_rgb(self._rgb[0]), self.camera, self._rgb[0], source)
         logger.info("tum %s: %d frames, camera %s, depth %s, GT %s", self.sequence, len(self), name, self.has_depth, T_gt is not None)
 
     def __len__(self) -> int:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slam.datasets.base import Dataset, check_image_size, check_timestamps, load_camera_yaml, register_dataset
+from slam.datasets.base import Dataset, check_camera_matches, check_image_size, check_timestamps, load_camera_yaml, register_dataset
 from slam.errors import DatasetError
 from slam.types import Frame
 
@@ -41,6 +41,8 @@ class VideoFile(Dataset):
                 raise DatasetError(f"{self.path}: no camera file; expected {candidates[0]} or {candidates[1]}, or pass camera=<yaml>")
             camera = found[0]
         self.camera = load_camera_yaml(camera)
+        if fps is not None and not 0 < fps < float("inf"):
+            raise DatasetError(f"{self.path}: option fps={fps}; expected a frame rate in Hz > 0")
 
         cap = self._open()
         rate = float(fps) if fps is not None else float(cap.get(cv2.CAP_PROP_FPS) or 0.0)
@@ -48,9 +50,15 @@ class VideoFile(Dataset):
             logger.warning("%s: no frame rate in the container, assuming 30 Hz", self.path)
             rate = 30.0
         n = 0
-        while cap.grab():
-            n += 1
-        cap.release()
+        try:
+            while cap.grab():
+                if n == 0:
+                    ok, bgr = cap.retrieve()
+                    if ok and bgr is not None:
+                        check_camera_matches(bgr, self.camera, self.path, camera)
+                n += 1
+        finally:
+            cap.release()
         if n == 0:
             raise DatasetError(f"{self.path}: OpenCV decodes no frames from this video")
         self.fps = rate
