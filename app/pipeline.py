@@ -24,7 +24,7 @@ from app.results import ResultsWriter, make_run_dir, point_latest
 from app.viewer import NullViewer, Viewer
 from slam.backend import Backend
 from slam.datasets import Dataset, build_dataset
-from slam.errors import DepthError, OutputError, SemslamError
+from slam.errors import ConfigError, DepthError, OutputError, SemslamError
 from slam.metrics import evaluate
 from slam.system import SlamSystem
 
@@ -101,8 +101,6 @@ def build_predictor(cfg: RunConfig):
     try:
         from nets.depth import load_depth_predictor  # the depth-network issue delivers this
     except ImportError:
-        from slam.errors import DepthError
-
         raise DepthError("--depth net: the depth network module (nets/depth.py) is not part of this version yet; use --depth sensor or stereo") from None
     return load_depth_predictor(cfg.slam.depth.weights)
 
@@ -110,14 +108,20 @@ def build_predictor(cfg: RunConfig):
 def build_semantic_map(cfg: RunConfig, camera, system: SlamSystem):
     """The semantic map with the configured detector, attached to ``system``; None when turned off.
 
-    A detector whose weights are missing is a warning, not a failure: the run goes on without labels.
+    A detector whose weights are missing from the default places is a warning, not a failure: the
+    run goes on without labels. An unknown name, or weights given explicitly that cannot be
+    loaded, is an error.
     """
     name = cfg.detector.name
     if name == "none":
         return None
     from maps.semantic_map import SemanticMap
-    from slam.errors import DepthError, OutputError, SemslamError
+    from nets.detector import available_detectors
 
+    if name not in ("oracle", *available_detectors()):
+        raise ConfigError(f"detector.name: unknown detector {name!r}; expected one of none, oracle, {', '.join(available_detectors())}")
+    if cfg.detector.weights and not Path(cfg.detector.weights).expanduser().exists():
+        raise ConfigError(f"detector.weights: {cfg.detector.weights}: no such file or folder")
     if name == "oracle":
         from maps.oracle import OracleDetector
 
@@ -129,6 +133,8 @@ def build_semantic_map(cfg: RunConfig, camera, system: SlamSystem):
         try:
             detector = build_detector(cfg.detector)
         except SemslamError as e:
+            if cfg.detector.weights:
+                raise
             log.warning("no semantic map: %s", e)
             return None
     return SemanticMap(cfg.semantic, detector, camera).attach(system)
@@ -144,11 +150,9 @@ def build_place_encoder(cfg: RunConfig):
 
         path = Path(lc.weights) if lc.weights else DEFAULT_WEIGHTS
         if not path.is_file():
-            if lc.encoder == "auto":
+            if lc.encoder == "auto" and not lc.weights:
                 log.warning("no loop closing: place-encoder weights %s not found (see README, Weights)", path)
                 return None
-            from slam.errors import ConfigError
-
             raise ConfigError(f"{path}: MobileNetV2 weights for the GeM place encoder not found")
         return GemPlaceEncoder(path)
     if lc.encoder == "orb_bow":

@@ -17,7 +17,8 @@ from __future__ import annotations
 import csv
 import json
 import logging
-import shutil
+import os
+import tempfile
 from pathlib import Path
 from typing import Literal
 
@@ -25,12 +26,16 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.spatial.transform import Rotation
 
-from slam.errors import ExportError
+from slam.errors import ExportError, OutputError
+from slam.files import atomic_write_text, describe_os_error
 from slam.labels import BACKGROUND
 
 log = logging.getLogger(__name__)
 
 FORMATS = ("ply", "pcd", "objects", "colmap")
+
+COLMAP_FILES = ("cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin")
+"""What a binary COLMAP model folder holds; an export replaces these and touches nothing else."""
 
 
 class ModelPoseRecord(BaseModel):
@@ -137,12 +142,15 @@ def export(result_dir: str | Path, fmt: Literal["ply", "pcd", "objects", "colmap
     d = Path(result_dir)
     if not d.is_dir():
         raise ExportError(f"{d}: results folder not found")
+    if fmt in ("ply", "pcd", "objects") and out is not None and Path(out).is_dir():
+        raise ExportError(f"--out {out}: is a folder; the {fmt} export writes one file (give its path)")
     if fmt in ("ply", "pcd"):
         return export_point_cloud(d, Path(out) if out else d / f"semantic_map.{fmt}")
     if fmt == "objects":
         dst = Path(out) if out else d / "objects_export.json"
         objs = load_objects(d)
-        dst.write_text(json.dumps(objs.model_dump(by_alias=True, exclude_none=True), indent=1))
+        _make_parent(dst)
+        atomic_write_text(dst, json.dumps(objs.model_dump(by_alias=True, exclude_none=True), indent=1))
         return dst
     if fmt == "colmap":
         return export_colmap(d, Path(out) if out else d / "colmap")
@@ -154,7 +162,7 @@ def export_point_cloud(result_dir: Path, path: Path) -> Path:
     import open3d as o3d
 
     cloud = load_semantic_cloud(result_dir)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    _make_parent(path)
     o3c = o3d.core
     pc = o3d.t.geometry.PointCloud()
     pc.point.positions = o3c.Tensor(cloud["xyz"].astype(np.float32))
@@ -162,12 +170,20 @@ def export_point_cloud(result_dir: Path, path: Path) -> Path:
     pc.point.label = o3c.Tensor(cloud["label"].astype(np.int32).reshape(-1, 1))
     pc.point.confidence = o3c.Tensor(cloud["confidence"].astype(np.float32).reshape(-1, 1))
     pc.point.instance = o3c.Tensor(cloud["instance"].astype(np.int32).reshape(-1, 1))
-    if not o3d.t.io.write_point_cloud(str(path), pc, write_ascii=False):
-        raise ExportError(f"{path}: open3d could not write the point cloud")
-    names = cloud["label_names"]
-    _add_label_comments(path, names)
+    # Written under a temporary name, labelled, then renamed: an existing file is replaced only when the new one is whole.
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        if not o3d.t.io.write_point_cloud(str(tmp), pc, write_ascii=False):
+            raise ExportError(f"{path}: open3d could not write the point cloud")
+        names = cloud["label_names"]
+        _add_label_comments(tmp, names)
+        os.replace(tmp, path)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write ({describe_os_error(e)})") from None
+    finally:
+        tmp.unlink(missing_ok=True)
     sidecar = path.with_name(path.name + ".labels.json")
-    sidecar.write_text(json.dumps({"label_names": names, "background": 0, "no_instance": -1,
+    atomic_write_text(sidecar, json.dumps({"label_names": names, "background": 0, "no_instance": -1,
                                    "fields": ["x", "y", "z", "rgb", "label", "confidence", "instance"]}, indent=1))
     return path
 
@@ -260,9 +276,42 @@ def export_colmap(result_dir: Path, out_dir: Path, min_track_length: int = 2) ->
         i = row[p]
         rec.add_point3D(xyz[i].astype(np.float64), pycolmap.Track(elems), rgb[i].astype(np.uint8))
     rec.update_point_3d_errors()
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    out_dir.mkdir(parents=True)
-    rec.write(str(out_dir))
+    _write_colmap_model(rec, out_dir)
     log.info("COLMAP model: %d images, %d points3D -> %s", rec.num_reg_images(), rec.num_points3D(), out_dir)
     return out_dir
+
+
+def _make_parent(path: Path) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot create its folder ({describe_os_error(e)})") from None
+
+
+def _write_colmap_model(rec, out_dir: Path) -> None:
+    """Write ``rec`` into ``out_dir`` without deleting anything: the folder must be new, empty or an
+    earlier COLMAP model (whose model files are replaced, each by rename); anything else is refused."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ExportError(f"--out {out_dir}: is a file; the COLMAP export writes a folder")
+    if out_dir.is_dir():
+        foreign = sorted(p.name for p in out_dir.iterdir() if p.name not in COLMAP_FILES)
+        if foreign:
+            listed = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+            raise ExportError(f"--out {out_dir}: the folder holds other files ({listed}); expected a new or empty folder, "
+                              "or an earlier COLMAP export (nothing is deleted)")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=".colmap.", dir=out_dir))
+    except OSError as e:
+        raise OutputError(f"{out_dir}: cannot write the COLMAP model ({describe_os_error(e)})") from None
+    try:
+        rec.write(str(tmp))
+        for p in sorted(tmp.iterdir()):
+            os.replace(p, out_dir / p.name)
+    except OSError as e:
+        raise OutputError(f"{out_dir}: cannot write the COLMAP model ({describe_os_error(e)})") from None
+    finally:
+        if tmp.is_dir():
+            for p in tmp.iterdir():
+                p.unlink(missing_ok=True)
+            tmp.rmdir()
