@@ -30,15 +30,22 @@ def _version(value: bool) -> None:
         raise typer.Exit()
 
 
+_terminal_log: logging.Handler | None = None
+
+
 @app.callback()
 def _root(
     verbose: bool = typer.Option(False, "--verbose", "-v", help="Log INFO messages to the terminal."),
     version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
 ) -> None:
+    global _terminal_log
     handler = logging.StreamHandler()
     handler.setLevel(logging.INFO if verbose else logging.WARNING)
     handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger()
+    if _terminal_log is not None:  # a second command in the same process (tests) replaces the first's
+        root.removeHandler(_terminal_log)
+    _terminal_log = handler
     root.addHandler(handler)
     root.setLevel(logging.INFO)
 
@@ -97,6 +104,8 @@ def _run_with_viewer(cfg, progress: bool, viz: bool, rrd: Optional[Path], serve:
 
     viewer = None
     if rrd is not None:
+        from app.results import check_output_file
+
         check_output_file(rrd, "--rrd")
     if viz or rrd is not None or serve:
         from app.viewer_rerun import build_viewer
@@ -126,24 +135,6 @@ def _raise_for_status(summary) -> None:
         typer.echo(f"semslam: interrupted by {summary.signal} after {summary.n_frames} frames; "
                    f"partial results in {summary.run_dir} (status interrupted)", err=True)
         raise typer.Exit(128 + int(getattr(signal, summary.signal or "SIGINT", signal.SIGINT)))
-
-
-def check_output_file(path: Path, what: str) -> None:
-    """Raise ``OutputError`` unless ``path`` can be created or overwritten as a file (its folder is made)."""
-    from slam.errors import OutputError
-    from slam.files import describe_os_error
-
-    if path.is_dir():
-        raise OutputError(f"{what} {path}: is a folder; expected a file path")
-    existed = path.exists()
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "ab"):
-            pass
-    except OSError as e:
-        raise OutputError(f"{what} {path}: cannot write there ({describe_os_error(e)})") from None
-    if not existed:
-        path.unlink(missing_ok=True)
 
 
 @app.command()
@@ -368,7 +359,12 @@ def _train_config(cls, config: Optional[Path], sets: list[str]):
     if config is not None:
         if not config.is_file():
             raise ConfigError(f"{config}: config file not found")
-        data = yaml.safe_load(config.read_text()) or {}
+        try:
+            data = yaml.safe_load(config.read_text()) or {}
+        except (UnicodeDecodeError, OSError, yaml.YAMLError) as e:
+            raise ConfigError(f"{config}: does not read as a YAML config ({type(e).__name__})") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{config}: expected a mapping at the top level")
     for kv in sets:
         if "=" not in kv:
             raise ConfigError(f"--set {kv!r}: expected KEY=VALUE")

@@ -116,6 +116,8 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
             raise ConfigError(f"{p}: config file not found")
         try:
             y = yaml.safe_load(p.read_text()) or {}
+        except (UnicodeDecodeError, OSError) as e:
+            raise ConfigError(f"{p}: cannot read it as a text file ({type(e).__name__}); expected a YAML config") from None
         except yaml.YAMLError as e:
             raise ConfigError(f"{p}: does not parse as YAML ({str(e).splitlines()[0]})") from None
         if not isinstance(y, dict):

@@ -154,11 +154,12 @@ def build_place_encoder(cfg: RunConfig):
                 log.warning("no loop closing: place-encoder weights %s not found (see README, Weights)", path)
                 return None
             raise ConfigError(f"{path}: MobileNetV2 weights for the GeM place encoder not found")
-        return GemPlaceEncoder(path)
+        return _load_weights(GemPlaceEncoder, path, "MobileNetV2 weights for the GeM place encoder")
     if lc.encoder == "orb_bow":
         from slam.bow import OrbBowPlaceEncoder, OrbVocabulary
 
-        return OrbBowPlaceEncoder(OrbVocabulary.load(lc.vocabulary) if lc.vocabulary else None)
+        vocabulary = _load_weights(OrbVocabulary.load, lc.vocabulary, "an ORB vocabulary .npz") if lc.vocabulary else None
+        return OrbBowPlaceEncoder(vocabulary)
     from nets.place_db import MetricNetEncoderConfig, build_metricnet_encoder
 
     return build_metricnet_encoder(MetricNetEncoderConfig(weights=lc.weights, checkpoint=lc.checkpoint))
@@ -399,6 +400,16 @@ class Pipeline:
         if self.semantic is not None:
             self.semantic.write(writer.dir)
             metrics["semantic"] = self.semantic.summary()
+
+
+def _load_weights(load, path, what: str):
+    """``load(path)``, with any failure to read the file as one ``ConfigError`` naming it."""
+    try:
+        return load(path)
+    except SemslamError:
+        raise
+    except Exception as e:  # noqa: BLE001 (torch / numpy raise many kinds for a bad file)
+        raise ConfigError(f"{path}: not {what} ({_one_line(e)[:160]})") from None
 
 
 def _one_line(e: BaseException) -> str:

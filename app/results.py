@@ -89,6 +89,21 @@ def point_latest(run_dir: Path) -> None:
         logging.getLogger(__name__).warning("%s: cannot point it at %s (%s)", latest, run_dir.name, describe_os_error(e))
 
 
+def check_output_file(path: Path, what: str) -> None:
+    """Raise ``OutputError`` unless ``path`` can be created or overwritten as a file (its folder is made)."""
+    if path.is_dir():
+        raise OutputError(f"{what} {path}: is a folder; expected a file path")
+    existed = path.exists()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "ab"):
+            pass
+    except OSError as e:
+        raise OutputError(f"{what} {path}: cannot write there ({describe_os_error(e)})") from None
+    if not existed:
+        path.unlink(missing_ok=True)
+
+
 def read_status(run_dir: str | Path) -> dict | None:
     """The run's ``metrics.json`` as a dict, with ``status`` ``killed`` when it says running but its
     process is gone; None when there is none (or it does not parse)."""

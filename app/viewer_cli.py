@@ -42,8 +42,11 @@ def view_command(
     rrd: Optional[Path] = typer.Option(None, "--rrd", help="Write the rebuilt recording to this .rrd file instead of showing it."),
 ) -> None:
     """Re-open a finished run in rerun: its recording.rrd if it has one, else rebuilt from its files."""
+    from app.results import check_output_file
     from app.viewer_rerun import view_results
 
+    if rrd is not None:
+        check_output_file(rrd, "--rrd")
     if serve and rrd is None:
         typer.echo("serving the run to the web viewer; Ctrl-C stops")
     out = view_results(result_dir, serve=serve, rrd_out=rrd)

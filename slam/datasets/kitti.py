@@ -154,7 +154,8 @@ class KittiOdometry(Dataset):
             else:
                 baseline = float(-(_offset(calib[p_right], K)[0] - t_left[0]))
                 if baseline <= 0:
-                    raise DatasetError(f"{calib_path}: {p_right} puts the right camera at x={-baseline:.3f} m; expected > 0")
+                    raise DatasetError(f"{calib_path}: {p_right} puts the right camera at x={baseline:.3f} m; expected > 0 "
+                                       f"({p_right}[0, 3] = -fx * baseline, negative)")
                 self._right = right
         self.has_stereo = self._right is not None
         self.has_depth = False
