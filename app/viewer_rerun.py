@@ -67,6 +67,7 @@ import socket
 import subprocess
 import sys
 import time
+import zipfile
 from pathlib import Path
 from typing import Any, Literal
 
@@ -856,7 +857,14 @@ def view_results(result_dir: str | Path, serve: bool = False, rrd_out: str | Pat
         viewer = RerunViewer("spawn", grpc_port=grpc_port, recording_name=d.name)
     else:
         raise ViewerError(f"{d}: no display for the native viewer; use --serve, or --rrd FILE to write a recording")
-    _log_results_folder(viewer, d)
+    try:
+        _log_results_folder(viewer, d)
+    except SemslamError:
+        raise
+    except (KeyError, ValueError, TypeError, IndexError, OSError, EOFError, zipfile.BadZipFile) as e:
+        # A damaged or foreign file (a hand-edited CSV, a truncated npz): say which folder, not where in the code.
+        raise ViewerError(f"{d}: cannot rebuild the recording from its files ({type(e).__name__}: {e}); "
+                          "expected the files of a semslam run") from None
     viewer.rec.flush(timeout_sec=60.0)
     if viewer.mode == "serve":
         url = viewer.web_url

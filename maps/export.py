@@ -111,7 +111,7 @@ def load_semantic_cloud(result_dir: str | Path) -> dict[str, np.ndarray | list[s
     mp_path = d / "map_points.npz"
     if not mp_path.is_file():
         raise ExportError(f"{d}: no map_points.npz (not a semslam results folder?)")
-    mp = np.load(mp_path)
+    mp = _load_npz(mp_path, ("xyz", "rgb"))
     xyz, rgb = mp["xyz"].astype(np.float64), mp["rgb"].astype(np.uint8)
     pid = mp["point_id"].astype(np.int64) if "point_id" in mp else np.arange(len(xyz), dtype=np.int64)
     n = len(xyz)
@@ -119,7 +119,7 @@ def load_semantic_cloud(result_dir: str | Path) -> dict[str, np.ndarray | list[s
            "confidence": np.zeros(n, np.float32), "instance": np.full(n, -1, np.int32), "label_names": [BACKGROUND]}
     sp_path = d / "semantic_points.npz"
     if sp_path.is_file():
-        sp = np.load(sp_path)
+        sp = _load_npz(sp_path, ("point_id", "label", "confidence", "instance", "label_names"))
         out["label_names"] = [str(s) for s in sp["label_names"]]
         order = np.argsort(sp["point_id"])
         sid = sp["point_id"][order]
@@ -212,11 +212,15 @@ def read_keyframes_csv(path: Path) -> list[tuple[int, int, np.ndarray]]:
     """Rows of ``keyframes.csv`` as (kf_id, frame_index, T_world_cam (4, 4) float64)."""
     rows = []
     with open(path, newline="") as f:
-        for r in csv.DictReader(f):
-            T = np.eye(4)
-            T[:3, :3] = Rotation.from_quat([float(r["qx"]), float(r["qy"]), float(r["qz"]), float(r["qw"])]).as_matrix()
-            T[:3, 3] = [float(r["tx"]), float(r["ty"]), float(r["tz"])]
-            rows.append((int(r["kf_id"]), int(r["frame_index"]), T))
+        for n, r in enumerate(csv.DictReader(f), start=2):
+            try:
+                T = np.eye(4)
+                T[:3, :3] = Rotation.from_quat([float(r["qx"]), float(r["qy"]), float(r["qz"]), float(r["qw"])]).as_matrix()
+                T[:3, 3] = [float(r["tx"]), float(r["ty"]), float(r["tz"])]
+                rows.append((int(r["kf_id"]), int(r["frame_index"]), T))
+            except (KeyError, TypeError, ValueError) as e:
+                raise ExportError(f"{path}: line {n} is not a keyframe row ({type(e).__name__}: {e}); "
+                                  "expected kf_id, frame_index, timestamp_s, tx ty tz qx qy qz qw") from None
     return rows
 
 
@@ -234,11 +238,15 @@ def export_colmap(result_dir: Path, out_dir: Path, min_track_length: int = 2) ->
     for name in ("camera.json", "observations.npz", "keyframes.csv", "map_points.npz"):
         if not (d / name).is_file():
             raise ExportError(f"{d}: no {name}; COLMAP export needs the semantic map's camera.json and observations.npz")
-    cam = json.loads((d / "camera.json").read_text())
-    K = np.asarray(cam["K"], np.float64)
+    try:
+        cam = json.loads((d / "camera.json").read_text())
+        K = np.asarray(cam["K"], np.float64).reshape(3, 3)
+        int(cam["width"]), int(cam["height"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise ExportError(f"{d / 'camera.json'}: not a camera file ({type(e).__name__}); expected K, width, height") from None
     kfs = read_keyframes_csv(d / "keyframes.csv")
-    obs = np.load(d / "observations.npz")
-    mp = np.load(d / "map_points.npz")
+    obs = _load_npz(d / "observations.npz", ("kf_id", "point_id", "u", "v"))
+    mp = _load_npz(d / "map_points.npz", ("xyz", "rgb", "point_id"))
     pid_map = mp["point_id"].astype(np.int64)
     xyz, rgb = mp["xyz"], mp["rgb"]
 
@@ -315,3 +323,16 @@ def _write_colmap_model(rec, out_dir: Path) -> None:
             for p in tmp.iterdir():
                 p.unlink(missing_ok=True)
             tmp.rmdir()
+
+
+def _load_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The arrays ``keys`` of the ``.npz`` file ``path`` (others too); ``ExportError`` when it does not read."""
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 (numpy and zipfile raise many kinds for a damaged file)
+        raise ExportError(f"{path}: not a readable .npz ({type(e).__name__}); expected a file a semslam run wrote") from None
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise ExportError(f"{path}: lacks {', '.join(missing)}; expected a file a semslam run wrote")
+    return arrays

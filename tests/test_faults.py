@@ -346,6 +346,13 @@ SWEEP = {
     "export-missing": (lambda t: ["export", t / "nope"], ("nope: results folder not found",)),
     "export-not-results": (lambda t: ["export", t, "-f", "ply"], ("no map_points.npz",)),
     "export-objects-none": (lambda t: ["export", t, "-f", "objects"], ("no objects.json",)),
+    "export-damaged-npz": (lambda t: ["export", _write(t, "map_points.npz", "garbage"), "-f", "ply"], ("map_points.npz: not a readable .npz",)),
+    "export-colmap-damaged-keyframes": (lambda t: ["export", _damaged_results(t, "keyframes.csv", "kf_id,x\n1\n"), "-f", "colmap"],
+                                        ("keyframes.csv: line 2 is not a keyframe row",)),
+    "export-colmap-damaged-camera": (lambda t: ["export", _damaged_results(t, "camera.json", "[1, 2]"), "-f", "colmap"],
+                                     ("camera.json: not a camera file",)),
+    "view-damaged-results": (lambda t: ["view", _damaged_results(t, "keyframes.csv", "kf_id,x\n1\n"), "--rrd", t / "x.rrd"],
+                             ("cannot rebuild the recording from its files",)),
     "view-not-results": (lambda t: ["view", t, "--rrd", t / "x.rrd"], ("not a results folder",)),
     "eval-loops-default-missing": (lambda t: ["eval-loops"], ("rtabmap_loop_closure_samples in the shared data", "pass PATH")),
     "bench-frontend-default-missing": (lambda t: ["bench", "frontend"], ("kitti_odometry_06_f0000-0050_stereo in the shared data",)),
@@ -377,6 +384,19 @@ def _rm(root: Path, rel: str) -> Path:
 def _write(root: Path, rel: str, text: str) -> Path:
     (root / rel).write_text(text)
     return root
+
+
+def _damaged_results(t: Path, name: str, text: str) -> Path:
+    """A results folder with every file a COLMAP export reads, ``name`` replaced by ``text``."""
+    from slam.files import atomic_savez
+
+    (t / "poses_tum.txt").write_text("0 0 0 0 0 0 0 1\n")
+    (t / "keyframes.csv").write_text("kf_id,frame_index,timestamp_s,tx,ty,tz,qx,qy,qz,qw\n0,0,0,0,0,0,0,0,0,1\n")
+    (t / "camera.json").write_text(json.dumps({"K": np.eye(3).tolist(), "width": 64, "height": 48}))
+    atomic_savez(t / "map_points.npz", xyz=np.zeros((1, 3)), rgb=np.zeros((1, 3), np.uint8), point_id=np.zeros(1, np.int64))
+    atomic_savez(t / "observations.npz", kf_id=np.zeros(1, np.int64), point_id=np.zeros(1, np.int64), u=np.zeros(1), v=np.zeros(1))
+    (t / name).write_text(text)
+    return t
 
 
 def _write_bytes(root: Path, rel: str, data: bytes) -> Path:
