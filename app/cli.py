@@ -472,8 +472,8 @@ def bench_depth_cmd(onnx: Optional[Path] = typer.Option(None, "--onnx", help="Al
 
 @bench_app.command("backend")
 def bench_backend_cmd(
-    n_keyframes: int = typer.Option(5000, "--keyframes"),
-    n_loops: int = typer.Option(100, "--loops"),
+    n_keyframes: int = typer.Option(5000, "--keyframes", min=2),
+    n_loops: int = typer.Option(100, "--loops", min=0),
 ) -> None:
     """Pose-graph update with many keyframes and loops; geometric verification of one candidate."""
     from app.bench_backend import bench_backend
@@ -512,12 +512,17 @@ def main() -> None:
     from slam.errors import SemslamError
 
     try:
-        rc = app(standalone_mode=False)
+        rc = app(standalone_mode=False, prog_name="semslam")
     except typer.Abort:
         typer.echo("semslam: interrupted", err=True)
         sys.exit(130)
-    except typer.TyperException as e:  # usage errors: click's own message
-        e.show()
+    except typer.TyperException as e:  # usage errors (a bad option value, a missing argument): one line too
+        ctx = getattr(e, "ctx", None)
+        if type(e).__name__ == "NoArgsIsHelpError" or not hasattr(e, "format_message"):
+            e.show()
+        else:
+            hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+            typer.echo(f"semslam: error: {' '.join(e.format_message().split())}{hint}", err=True)
         sys.exit(getattr(e, "exit_code", 2))
     except SemslamError as e:
         typer.echo(f"semslam: error: {_error_line(e)}", err=True)

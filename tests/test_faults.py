@@ -327,6 +327,11 @@ SWEEP = {
     "config-string-for-number": (_config({"slam": {"frontend": {"min_inliers": "many"}}}), ("slam.frontend.min_inliers",)),
     "dump-config-missing": (lambda t: ["dump-config", "-c", t / "nope.yaml"], ("nope.yaml: config file not found",)),
     # command-line options
+    "usage-bad-choice": (_synthetic("--depth", "lidar"), ("Invalid value for '--depth'", "'lidar' is not one of", "semslam run --help")),
+    "usage-missing-argument": (lambda t: ["run"], ("Missing argument 'dataloader'",)),
+    "usage-unknown-option": (_synthetic("--frames", "3"), ("No such option: --frames",)),
+    "usage-not-a-number": (_synthetic("-n", "three"), ("Invalid value for '--n-frames'", "valid integer")),
+    "usage-bench-range": (lambda t: ["bench", "backend", "--keyframes", "-5"], ("--keyframes", "greater than or equal to 2")),
     "opt-no-equals": (_synthetic("--opt", "n_frames"), ("--opt 'n_frames': expected KEY=VALUE",)),
     "start-past-end": (_synthetic("--start", "10"), ("--start 10 is past the end of the sequence (3 frames)",)),
     "n-frames-zero": (_synthetic("-n", "0"), ("dataset.n_frames",)),
