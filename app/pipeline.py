@@ -25,6 +25,7 @@ from app.viewer import NullViewer, Viewer
 from slam.backend import Backend
 from slam.datasets import Dataset, build_dataset
 from slam.errors import ConfigError, DepthError, OutputError, SemslamError
+from slam.files import describe_os_error
 from slam.metrics import evaluate
 from slam.system import SlamSystem
 
@@ -361,12 +362,14 @@ class Pipeline:
         metrics = self._live_metrics(summary)
         try:
             self._final_outputs(writer, summary, metrics)
-        except (OutputError, OSError) as e:
-            # Disk full or gone read-only while finishing: say so in the status if that still can be written.
+        except Exception as e:  # noqa: BLE001 (a disk gone full or read-only, or the error that stopped the run, again)
+            # Say so in the status if that still can be written; the first error is the one reported.
             if error is None:
-                error = e if isinstance(e, OutputError) else OutputError(_one_line(e))
+                error = OutputError(f"{e.filename or writer.dir}: cannot write ({describe_os_error(e)})") if isinstance(e, OSError) else e
                 summary.status, summary.error = "crashed", _one_line(error)
                 writer.log_to_file(logging.ERROR, f"run crashed while writing its results: {summary.error}")
+            else:
+                writer.log_to_file(logging.WARNING, f"final outputs incomplete: {_one_line(e)}")
             metrics.update(self._live_metrics(summary))
         try:
             summary.metrics = metrics

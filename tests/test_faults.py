@@ -359,6 +359,7 @@ SWEEP = {
     "view-damaged-results": (lambda t: ["view", _damaged_results(t, "keyframes.csv", "kf_id,x\n1\n"), "--rrd", t / "x.rrd"],
                              ("cannot rebuild the recording from its files",)),
     "view-not-results": (lambda t: ["view", t, "--rrd", t / "x.rrd"], ("not a results folder",)),
+    "eval-loops-missing-folder": (lambda t: ["eval-loops", t / "nope"], ("nope: no such folder", "loop GT matrix")),
     "eval-loops-default-missing": (lambda t: ["eval-loops"], ("rtabmap_loop_closure_samples in the shared data", "pass PATH")),
     "bench-frontend-default-missing": (lambda t: ["bench", "frontend"], ("kitti_odometry_06_f0000-0050_stereo in the shared data",)),
     "bench-tracking-default-missing": (lambda t: ["bench", "tracking"], ("kitti_odometry_07_f0000-0159 in the shared data",)),
@@ -433,6 +434,13 @@ def test_sweep(case, tmp_path, capsys, monkeypatch):
     assert_one_error(r, *needles)
     for run in assert_files_parse(tmp_path / "out"):
         assert status_of(run)["status"] in ("crashed", "failed"), run
+
+
+def test_depth_net_hint_fits_the_dataset(tmp_path, capsys, fast_cfg):
+    """A mono dataset is not told to use --depth sensor or stereo, which it cannot."""
+    line = assert_one_error(run_cli(capsys, "run", "kitti", kitti_tree(tmp_path / "k"), "-s", "00", "--depth", "net",
+                                    "-c", fast_cfg, "-o", tmp_path / "out"), "--depth net needs --depth-weights PATH")
+    assert "sensor" not in line and "stereo" not in line
 
 
 # ----------------------------------------------------------------- silent wrong results that now fail or work
