@@ -123,6 +123,9 @@ def build_semantic_map(cfg: RunConfig, camera, system: SlamSystem):
         raise ConfigError(f"detector.name: unknown detector {name!r}; expected one of none, oracle, {', '.join(available_detectors())}")
     if cfg.detector.weights and not Path(cfg.detector.weights).expanduser().exists():
         raise ConfigError(f"detector.weights: {cfg.detector.weights}: no such file or folder")
+    for cls, model in (cfg.semantic.object_models or {}).items():
+        if not Path(model).expanduser().is_file():
+            raise ConfigError(f"semantic.object_models.{cls}: {model}: no such file; expected a PLY/PCD point cloud in metres")
     if name == "oracle":
         from maps.oracle import OracleDetector
 

@@ -321,6 +321,8 @@ SWEEP = {
     "config-depth-range": (_config({"slam": {"depth": {"min_depth_m": 5.0, "max_depth_m": 1.0}}}),
                            ("min_depth_m (5.0) must be below max_depth_m (1.0)",)),
     "config-unknown-detector": (_config({"detector": {"name": "yolov99"}}), ("detector.name: unknown detector 'yolov99'",)),
+    "config-object-model-missing": (_config({"semantic": {"object_models": {"cup": "/nonexistent/cup.ply"}}, "detector": {"name": "oracle"}}),
+                                    ("semantic.object_models.cup: /nonexistent/cup.ply: no such file",)),
     "config-unknown-encoder": (_config({"loops": {"encoder": "netvlad"}}), ("loops.encoder",)),
     "config-status-period-zero": (_config({"output": {"status_every_s": 0}}), ("output.status_every_s",)),
     "config-tracked-fraction": (_config({"min_tracked_fraction": 2}), ("min_tracked_fraction",)),
