@@ -48,7 +48,8 @@ class OutputConfig(BaseModel):
     """Rewrite ``map_points.npz`` every this-many keyframes (and at the end)."""
     status_every_s: float = Field(5.0, gt=0)
     """Rewrite ``metrics.json`` (status "running", counts so far) and, when keyframes were added,
-    the map at least this often, so a killed run leaves them this fresh."""
+    ``map_points.npz`` at least this often, so a killed run leaves them this fresh (the semantic
+    files follow ``map_every_n_keyframes``)."""
 
 
 class LoopsConfig(BaseModel):

@@ -277,9 +277,10 @@ class Pipeline:
                     if summary.n_frames == 1:
                         point_latest(run_dir)
                     if time.perf_counter() - t_flush > cfg.output.status_every_s:
-                        # A killed run (kill -9) keeps a map and a status at most this old.
+                        # A killed run (kill -9) keeps map points and a status at most this old (the
+                        # semantic files, costlier to build, follow map_every_n_keyframes).
                         if len(kfs) > kf_flushed:
-                            self._write_maps(writer)
+                            writer.map_points(self.system.frontend.map)
                             kf_flushed = len(kfs)
                         writer.metrics(self._live_metrics(summary))
                         t_flush = time.perf_counter()
