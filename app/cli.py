@@ -115,7 +115,7 @@ def _run_with_viewer(cfg, progress: bool, viz: bool, rrd: Optional[Path], serve:
             typer.echo(f"rerun web viewer: {viewer.web_url}")
     summary = Pipeline(cfg, viewer=viewer).run(progress=progress)
     _print_summary(summary)
-    if viewer is not None and summary.status != "interrupted":
+    if viewer is not None:
         from app.viewer_rerun import finish_viewer
 
         finish_viewer(viewer, summary.run_dir)
