@@ -14,6 +14,7 @@ import errno
 import io
 import json
 import os
+import re
 import resource
 import signal
 import subprocess
@@ -465,7 +466,7 @@ def test_uniform_grey_sequence_fails_loudly(tmp_path, capsys, fast_cfg):
     root = tum_tree(tmp_path / "grey", grey, [np.full((48, 64), 2.0, np.float32)] * 4)
     r = run_cli(capsys, "run", "tum", root, "--opt", f"camera={root / 'cam.yaml'}", "-c", fast_cfg, "-o", tmp_path / "out", "--no-progress")
     assert_one_error(r, "tracking never started", "none of the 4 frames", "status failed")
-    assert "frames before initialisation │ 4" in r.out.replace("  ", " ") or "4" in r.out
+    assert re.search(r"frames before initialisation\s*│\s*4\s", r.out) and re.search(r"frames\s*│\s*4 \(0 tracked\)", r.out), r.out
     (run,) = assert_files_parse(tmp_path / "out")
     m = status_of(run)
     assert (m["status"], m["frames_before_init"], m["frames_tracked"], m["keyframes"]) == ("failed", 4, 0, 0)
@@ -548,21 +549,20 @@ def test_finished_run_files_and_modes(tmp_path, capsys, fast_cfg):
     assert m["status"] == "finished" and m["pid"] == os.getpid() and m["frames"] == 6
     modes = {p.name: p.stat().st_mode & 0o777 for p in run.iterdir()}
     assert set(modes.values()) == {0o644}, modes
-    assert (run / "loops.csv").read_text().startswith("query_kf,") or "," in (run / "loops.csv").read_text().splitlines()[0]
+    from slam.loop_closing import LOOP_RECORD_FIELDS
+
+    assert (run / "loops.csv").read_text().splitlines() == [",".join(LOOP_RECORD_FIELDS)]
     assert "relocalised" not in (run / "semslam.log").read_text()
 
 
 def test_colmap_export_never_deletes(tmp_path, capsys):
     """``--out`` set to the results folder, to a folder with user files or to a file: refused, all kept;
     an earlier export is replaced in place."""
-    from maps.semantic_map import write_camera
-
     r = run_cli(capsys, "run", "synthetic", "--opt", "width=160", "--opt", "height=120", "-n", "6",
                 "-c", write_yaml(tmp_path / "c.yaml", {"detector": {"name": "oracle"}, "loops": {"encoder": "none"}}),
                 "-o", tmp_path / "out", "--no-progress")
     assert r.code == 0, r.err
     (run,) = assert_files_parse(tmp_path / "out")
-    write_camera  # the run wrote camera.json and observations.npz through the semantic map
     before = sorted(p.name for p in run.iterdir())
     assert_one_error(run_cli(capsys, "export", run, "-f", "colmap", "--out", run), "holds other files", "nothing is deleted")
     assert sorted(p.name for p in run.iterdir()) == before
