@@ -46,6 +46,10 @@ class OutputConfig(BaseModel):
     """Root of the results folders: ``<out_dir>/<dataset>-<sequence>/<timestamp>/``."""
     map_every_n_keyframes: int = Field(10, ge=1)
     """Rewrite ``map_points.npz`` every this-many keyframes (and at the end)."""
+    status_every_s: float = Field(5.0, gt=0)
+    """Rewrite ``metrics.json`` (status "running", counts so far) and, when keyframes were added,
+    ``map_points.npz`` at least this often, so a killed run leaves them this fresh (the semantic
+    files follow ``map_every_n_keyframes``)."""
 
 
 class LoopsConfig(BaseModel):
@@ -91,6 +95,10 @@ class RunConfig(BaseModel):
     sharing cores with other work, makes torch much slower)."""
     backend: BackendConfig = BackendConfig()
     """Pose graph and loop verification."""
+    min_tracked_fraction: float = Field(0.5, ge=0, le=1)
+    """A run that tracks fewer than this fraction of its frames (frames before initialisation and
+    lost frames count against it) ends with status "failed" and a non-zero exit; one that never
+    initialises always does. 0 turns the fraction check off."""
 
 
 def _deep_update(base: dict, over: dict) -> dict:
@@ -109,6 +117,8 @@ def load_config(path: str | Path | None = None, overrides: dict | None = None) -
             raise ConfigError(f"{p}: config file not found")
         try:
             y = yaml.safe_load(p.read_text()) or {}
+        except (UnicodeDecodeError, OSError) as e:
+            raise ConfigError(f"{p}: cannot read it as a text file ({type(e).__name__}); expected a YAML config") from None
         except yaml.YAMLError as e:
             raise ConfigError(f"{p}: does not parse as YAML ({str(e).splitlines()[0]})") from None
         if not isinstance(y, dict):

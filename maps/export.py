@@ -17,7 +17,8 @@ from __future__ import annotations
 import csv
 import json
 import logging
-import shutil
+import os
+import tempfile
 from pathlib import Path
 from typing import Literal
 
@@ -25,12 +26,16 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.spatial.transform import Rotation
 
-from slam.errors import ExportError
+from slam.errors import ExportError, OutputError
+from slam.files import atomic_write_text, describe_os_error
 from slam.labels import BACKGROUND
 
 log = logging.getLogger(__name__)
 
 FORMATS = ("ply", "pcd", "objects", "colmap")
+
+COLMAP_FILES = ("cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin")
+"""What a binary COLMAP model folder holds; an export replaces these and touches nothing else."""
 
 
 class ModelPoseRecord(BaseModel):
@@ -106,7 +111,7 @@ def load_semantic_cloud(result_dir: str | Path) -> dict[str, np.ndarray | list[s
     mp_path = d / "map_points.npz"
     if not mp_path.is_file():
         raise ExportError(f"{d}: no map_points.npz (not a semslam results folder?)")
-    mp = np.load(mp_path)
+    mp = _load_npz(mp_path, ("xyz", "rgb"))
     xyz, rgb = mp["xyz"].astype(np.float64), mp["rgb"].astype(np.uint8)
     pid = mp["point_id"].astype(np.int64) if "point_id" in mp else np.arange(len(xyz), dtype=np.int64)
     n = len(xyz)
@@ -114,7 +119,7 @@ def load_semantic_cloud(result_dir: str | Path) -> dict[str, np.ndarray | list[s
            "confidence": np.zeros(n, np.float32), "instance": np.full(n, -1, np.int32), "label_names": [BACKGROUND]}
     sp_path = d / "semantic_points.npz"
     if sp_path.is_file():
-        sp = np.load(sp_path)
+        sp = _load_npz(sp_path, ("point_id", "label", "confidence", "instance", "label_names"))
         out["label_names"] = [str(s) for s in sp["label_names"]]
         order = np.argsort(sp["point_id"])
         sid = sp["point_id"][order]
@@ -137,12 +142,15 @@ def export(result_dir: str | Path, fmt: Literal["ply", "pcd", "objects", "colmap
     d = Path(result_dir)
     if not d.is_dir():
         raise ExportError(f"{d}: results folder not found")
+    if fmt in ("ply", "pcd", "objects") and out is not None and Path(out).is_dir():
+        raise ExportError(f"--out {out}: is a folder; the {fmt} export writes one file (give its path)")
     if fmt in ("ply", "pcd"):
         return export_point_cloud(d, Path(out) if out else d / f"semantic_map.{fmt}")
     if fmt == "objects":
         dst = Path(out) if out else d / "objects_export.json"
         objs = load_objects(d)
-        dst.write_text(json.dumps(objs.model_dump(by_alias=True, exclude_none=True), indent=1))
+        _make_parent(dst)
+        atomic_write_text(dst, json.dumps(objs.model_dump(by_alias=True, exclude_none=True), indent=1))
         return dst
     if fmt == "colmap":
         return export_colmap(d, Path(out) if out else d / "colmap")
@@ -154,7 +162,7 @@ def export_point_cloud(result_dir: Path, path: Path) -> Path:
     import open3d as o3d
 
     cloud = load_semantic_cloud(result_dir)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    _make_parent(path)
     o3c = o3d.core
     pc = o3d.t.geometry.PointCloud()
     pc.point.positions = o3c.Tensor(cloud["xyz"].astype(np.float32))
@@ -162,12 +170,20 @@ def export_point_cloud(result_dir: Path, path: Path) -> Path:
     pc.point.label = o3c.Tensor(cloud["label"].astype(np.int32).reshape(-1, 1))
     pc.point.confidence = o3c.Tensor(cloud["confidence"].astype(np.float32).reshape(-1, 1))
     pc.point.instance = o3c.Tensor(cloud["instance"].astype(np.int32).reshape(-1, 1))
-    if not o3d.t.io.write_point_cloud(str(path), pc, write_ascii=False):
-        raise ExportError(f"{path}: open3d could not write the point cloud")
-    names = cloud["label_names"]
-    _add_label_comments(path, names)
+    # Written under a temporary name, labelled, then renamed: an existing file is replaced only when the new one is whole.
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        if not o3d.t.io.write_point_cloud(str(tmp), pc, write_ascii=False):
+            raise ExportError(f"{path}: open3d could not write the point cloud")
+        names = cloud["label_names"]
+        _add_label_comments(tmp, names)
+        os.replace(tmp, path)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write ({describe_os_error(e)})") from None
+    finally:
+        tmp.unlink(missing_ok=True)
     sidecar = path.with_name(path.name + ".labels.json")
-    sidecar.write_text(json.dumps({"label_names": names, "background": 0, "no_instance": -1,
+    atomic_write_text(sidecar, json.dumps({"label_names": names, "background": 0, "no_instance": -1,
                                    "fields": ["x", "y", "z", "rgb", "label", "confidence", "instance"]}, indent=1))
     return path
 
@@ -196,11 +212,15 @@ def read_keyframes_csv(path: Path) -> list[tuple[int, int, np.ndarray]]:
     """Rows of ``keyframes.csv`` as (kf_id, frame_index, T_world_cam (4, 4) float64)."""
     rows = []
     with open(path, newline="") as f:
-        for r in csv.DictReader(f):
-            T = np.eye(4)
-            T[:3, :3] = Rotation.from_quat([float(r["qx"]), float(r["qy"]), float(r["qz"]), float(r["qw"])]).as_matrix()
-            T[:3, 3] = [float(r["tx"]), float(r["ty"]), float(r["tz"])]
-            rows.append((int(r["kf_id"]), int(r["frame_index"]), T))
+        for n, r in enumerate(csv.DictReader(f), start=2):
+            try:
+                T = np.eye(4)
+                T[:3, :3] = Rotation.from_quat([float(r["qx"]), float(r["qy"]), float(r["qz"]), float(r["qw"])]).as_matrix()
+                T[:3, 3] = [float(r["tx"]), float(r["ty"]), float(r["tz"])]
+                rows.append((int(r["kf_id"]), int(r["frame_index"]), T))
+            except (KeyError, TypeError, ValueError) as e:
+                raise ExportError(f"{path}: line {n} is not a keyframe row ({type(e).__name__}: {e}); "
+                                  "expected kf_id, frame_index, timestamp_s, tx ty tz qx qy qz qw") from None
     return rows
 
 
@@ -218,11 +238,15 @@ def export_colmap(result_dir: Path, out_dir: Path, min_track_length: int = 2) ->
     for name in ("camera.json", "observations.npz", "keyframes.csv", "map_points.npz"):
         if not (d / name).is_file():
             raise ExportError(f"{d}: no {name}; COLMAP export needs the semantic map's camera.json and observations.npz")
-    cam = json.loads((d / "camera.json").read_text())
-    K = np.asarray(cam["K"], np.float64)
+    try:
+        cam = json.loads((d / "camera.json").read_text())
+        K = np.asarray(cam["K"], np.float64).reshape(3, 3)
+        int(cam["width"]), int(cam["height"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise ExportError(f"{d / 'camera.json'}: not a camera file ({type(e).__name__}); expected K, width, height") from None
     kfs = read_keyframes_csv(d / "keyframes.csv")
-    obs = np.load(d / "observations.npz")
-    mp = np.load(d / "map_points.npz")
+    obs = _load_npz(d / "observations.npz", ("kf_id", "point_id", "u", "v"))
+    mp = _load_npz(d / "map_points.npz", ("xyz", "rgb", "point_id"))
     pid_map = mp["point_id"].astype(np.int64)
     xyz, rgb = mp["xyz"], mp["rgb"]
 
@@ -260,9 +284,55 @@ def export_colmap(result_dir: Path, out_dir: Path, min_track_length: int = 2) ->
         i = row[p]
         rec.add_point3D(xyz[i].astype(np.float64), pycolmap.Track(elems), rgb[i].astype(np.uint8))
     rec.update_point_3d_errors()
-    if out_dir.exists():
-        shutil.rmtree(out_dir)
-    out_dir.mkdir(parents=True)
-    rec.write(str(out_dir))
+    _write_colmap_model(rec, out_dir)
     log.info("COLMAP model: %d images, %d points3D -> %s", rec.num_reg_images(), rec.num_points3D(), out_dir)
     return out_dir
+
+
+def _make_parent(path: Path) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot create its folder ({describe_os_error(e)})") from None
+
+
+def _write_colmap_model(rec, out_dir: Path) -> None:
+    """Write ``rec`` into ``out_dir`` without deleting anything: the folder must be new, empty or an
+    earlier COLMAP model (whose model files are replaced, each by rename); anything else is refused."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ExportError(f"--out {out_dir}: is a file; the COLMAP export writes a folder")
+    if out_dir.is_dir():
+        foreign = sorted(p.name for p in out_dir.iterdir() if p.name not in COLMAP_FILES)
+        if foreign:
+            listed = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+            raise ExportError(f"--out {out_dir}: the folder holds other files ({listed}); expected a new or empty folder, "
+                              "or an earlier COLMAP export (nothing is deleted)")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=".colmap.", dir=out_dir))
+    except OSError as e:
+        raise OutputError(f"{out_dir}: cannot write the COLMAP model ({describe_os_error(e)})") from None
+    try:
+        rec.write(str(tmp))
+        for p in sorted(tmp.iterdir()):
+            os.replace(p, out_dir / p.name)
+    except OSError as e:
+        raise OutputError(f"{out_dir}: cannot write the COLMAP model ({describe_os_error(e)})") from None
+    finally:
+        if tmp.is_dir():
+            for p in tmp.iterdir():
+                p.unlink(missing_ok=True)
+            tmp.rmdir()
+
+
+def _load_npz(path: Path, keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The arrays ``keys`` of the ``.npz`` file ``path`` (others too); ``ExportError`` when it does not read."""
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001 (numpy and zipfile raise many kinds for a damaged file)
+        raise ExportError(f"{path}: not a readable .npz ({type(e).__name__}); expected a file a semslam run wrote") from None
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise ExportError(f"{path}: lacks {', '.join(missing)}; expected a file a semslam run wrote")
+    return arrays
