@@ -11,6 +11,7 @@ from typing import Optional
 import typer
 
 from app.viewer_cli import RRD_HELP, SERVE_HELP, VIZ_HELP, bench_viewer_command, view_command
+from app.weights_cli import weights_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Monocular semantic SLAM: depth-fed ORB tracking, semantic map, learned loops, rerun.")
@@ -438,6 +439,22 @@ def bench_detectors_cmd(images: Optional[Path] = typer.Argument(None, help="Fold
 
 app.command("view")(view_command)
 bench_app.command("viewer")(bench_viewer_command)
+app.add_typer(weights_app, name="weights")
+
+
+@train_app.command("vocabulary")
+def train_vocabulary_cmd(
+    out: Path = typer.Option(Path("weights/orb_vocab_k10_L4.npz"), "--out", "-o", help="Where to write the vocabulary .npz."),
+    k: int = typer.Option(10, "--k", help="Branching factor of the vocabulary tree."),
+    levels: int = typer.Option(4, "--levels", help="Depth of the tree (at most k^levels words)."),
+) -> None:
+    """The ORB bag-of-words vocabulary (slam.bow) on KITTI 07, NYU, TUM fr1 and synthetic frames, never the RTAB-Map set."""
+    from slam.bow import train_default_vocabulary
+
+    voc = train_default_vocabulary(k, levels)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    voc.save(out)
+    typer.echo(f"{out}: {voc.n_words} words from {voc.n_train_descriptors} descriptors of {voc.n_train_images} images ({', '.join(voc.sources)})")
 
 
 def main() -> None:

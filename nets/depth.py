@@ -106,11 +106,16 @@ def _build_fcn(cfg: DepthNetConfig, pretrained: bool) -> nn.Module:
 
 @register_depth_arch("mobilenet_v2")
 def _build_mobilenet(cfg: DepthNetConfig, pretrained: bool) -> nn.Module:
-    from nets.depth_mobilenet import IMAGENET_MOBILENET_V2, MobileNetV2Depth
+    from nets.depth_mobilenet import MobileNetV2Depth
 
     weights = None
     if pretrained and cfg.encoder_weights:
-        weights = IMAGENET_MOBILENET_V2 if cfg.encoder_weights == "imagenet" else Path(cfg.encoder_weights)
+        if cfg.encoder_weights == "imagenet":
+            from nets.weights import require
+
+            weights = require("imagenet_mobilenet_v2")
+        else:
+            weights = Path(cfg.encoder_weights)
     return MobileNetV2Depth(weights, cfg.decoder_channels, cfg.freeze_encoder_bn, cfg.depth_activation,
                             cfg.depth_prior_m, cfg.confidence, cfg.frozen_encoder_blocks, cfg.coord_channels)
 

@@ -1,14 +1,14 @@
 """Building detectors by name: a registry (duplicate names refused), a config, ``build_detector``.
 
 Names: ``fasterrcnn_resnet50_fpn_v2``, ``fasterrcnn_mobilenet_v3_large_fpn``,
-``fasterrcnn_mobilenet_v3_large_320_fpn`` (torchvision, COCO weights from a local file or the
-torch hub cache), ``yolox_nano`` and ``fastestdet`` (ONNX, run by OpenCV). The ground-truth
+``fasterrcnn_mobilenet_v3_large_320_fpn`` (torchvision COCO weights), ``yolox_nano`` and
+``fastestdet`` (ONNX, run by OpenCV). Weights not given explicitly come from the weights registry
+(``nets.weights``: found locally, else downloaded once and checked). The ground-truth
 oracle of the synthetic scene is not a network and lives in ``maps.oracle``.
 """
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Callable
 
@@ -17,7 +17,6 @@ from pydantic import BaseModel, ConfigDict, Field
 from slam.detection import Detector
 from slam.errors import DetectorError
 from slam.labels import resolve_classes
-from slam.paths import shared_dir
 
 _REGISTRY: dict[str, Callable[..., Detector]] = {}
 
@@ -46,7 +45,7 @@ class DetectorConfig(BaseModel):
     name: str = "yolox_nano"
     """Detector name (``available_detectors()``)."""
     weights: str | None = None
-    """Checkpoint or model file/folder; None searches the default places (``default_weight_dirs``)."""
+    """Checkpoint or model file/folder; None = the registry's copy (``semslam weights list``)."""
     score_floor: float = Field(0.05, ge=0, le=1)
     """Keep detections at least this confident (kept as soft evidence, not hard decisions)."""
     classes: list[str] | str | None = None
@@ -55,25 +54,19 @@ class DetectorConfig(BaseModel):
     """Detector-specific options (``min_size`` for Faster R-CNN, ``nms_iou`` for the ONNX models)."""
 
 
-def default_weight_dirs() -> list[Path]:
-    """Folders searched for ONNX models: ``$SEMSLAM_WEIGHTS``, ``<repo>/../shared/weights``, ``~/.cache/semslam/weights``."""
-    dirs = []
-    if os.environ.get("SEMSLAM_WEIGHTS"):
-        dirs.append(Path(os.environ["SEMSLAM_WEIGHTS"]))
-    dirs.append(shared_dir() / "weights")
-    dirs.append(Path.home() / ".cache" / "semslam" / "weights")
-    return dirs
+def registry_weights(name: str) -> Path:
+    """The registry's verified copy of ``name`` (downloaded on first use unless offline), as a ``DetectorError``."""
+    from nets.weights import require
+    from slam.errors import WeightsError
+
+    try:
+        return require(name)
+    except WeightsError as e:
+        raise DetectorError(str(e)) from None
 
 
-def _onnx_weights(name: str, file_name: str, weights: str | None) -> Path:
-    if weights is not None:
-        return Path(weights).expanduser()
-    for d in default_weight_dirs():
-        for p in (d / name / file_name, d / file_name):
-            if p.is_file():
-                return p
-    where = ", ".join(str(d / name) for d in default_weight_dirs())
-    raise DetectorError(f"{name}: model file {file_name} not found; put it in one of: {where} (or pass its path)")
+def _onnx_weights(name: str, weights: str | None) -> Path:
+    return Path(weights).expanduser() if weights is not None else registry_weights(name)
 
 
 def build_detector(name: str | DetectorConfig, weights: str | None = None, score_floor: float = 0.05,
@@ -105,11 +98,11 @@ for _arch in ("fasterrcnn_resnet50_fpn_v2", "fasterrcnn_mobilenet_v3_large_fpn",
 def _yolox(weights, score_floor, classes, **options):
     from nets.detector_onnx import YoloxNano
 
-    return YoloxNano(_onnx_weights("yolox_nano", YoloxNano.file_name, weights), score_floor, classes, **options)
+    return YoloxNano(_onnx_weights("yolox_nano", weights), score_floor, classes, **options)
 
 
 @register_detector("fastestdet")
 def _fastestdet(weights, score_floor, classes, **options):
     from nets.detector_onnx import FastestDet
 
-    return FastestDet(_onnx_weights("fastestdet", FastestDet.file_name, weights), score_floor, classes, **options)
+    return FastestDet(_onnx_weights("fastestdet", weights), score_floor, classes, **options)

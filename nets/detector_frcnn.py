@@ -1,10 +1,11 @@
 """Faster R-CNN detectors from torchvision, three backbones (seed 003's accuracy-versus-cost study).
 
 ``fasterrcnn_resnet50_fpn_v2``, ``fasterrcnn_mobilenet_v3_large_fpn`` and
-``fasterrcnn_mobilenet_v3_large_320_fpn``. Nothing is downloaded: COCO weights come from a local
-checkpoint, given explicitly or found in the torch hub cache
-(``$TORCH_HOME/hub/checkpoints``, default ``~/.cache/torch/hub/checkpoints``) under torchvision's
-own file name (``COCO_FILES``). A fine-tuned checkpoint written by ``nets.train_detector`` (a dict
+``fasterrcnn_mobilenet_v3_large_320_fpn``. COCO weights come from a checkpoint given explicitly,
+else from the weights registry (``nets.weights``): torchvision's own file (``COCO_FILES``) in the
+torch hub cache (``$TORCH_HOME/hub/checkpoints``, default ``~/.cache/torch/hub/checkpoints``), or
+in ``$SEMSLAM_WEIGHTS`` / the semslam cache, downloaded through torchvision's weights API on first
+use unless ``$SEMSLAM_OFFLINE`` is set. A fine-tuned checkpoint written by ``nets.train_detector`` (a dict
 with ``model``, ``class_names``, ``arch``) loads the same way. Random weights are for tests and
 cost benchmarks only (``allow_random=True``).
 """
@@ -12,7 +13,6 @@ cost benchmarks only (``allow_random=True``).
 from __future__ import annotations
 
 import logging
-import os
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +37,9 @@ COCO_FILES = {
 
 def hub_checkpoint_dir() -> Path:
     """Where torchvision caches checkpoints: ``$TORCH_HOME/hub/checkpoints`` (default ``~/.cache/torch``)."""
-    home = os.environ.get("TORCH_HOME") or os.path.join(os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "torch")
-    return Path(home) / "hub" / "checkpoints"
+    from nets.weights import torch_hub_dir
+
+    return torch_hub_dir()
 
 
 def coco_category_names() -> list[str]:
@@ -75,7 +76,7 @@ def _replace_bn(module: nn.Module, frozen_cls) -> None:
 
 
 def find_weights(arch: str, weights: str | Path | None) -> Path:
-    """The checkpoint to load: ``weights`` when given, else torchvision's COCO file in the hub cache."""
+    """The checkpoint to load: ``weights`` when given, else torchvision's COCO file from the registry."""
     if weights is not None:
         p = Path(weights).expanduser()
         if p.is_dir():
@@ -83,12 +84,9 @@ def find_weights(arch: str, weights: str | Path | None) -> Path:
         if not p.is_file():
             raise DetectorError(f"{arch}: weights file {p} not found")
         return p
-    p = hub_checkpoint_dir() / COCO_FILES[arch]
-    if not p.is_file():
-        raise DetectorError(
-            f"{arch}: no COCO weights; put torchvision's {COCO_FILES[arch]} in {p.parent} "
-            f"(or give the file as the detector weights); nothing is downloaded")
-    return p
+    from nets.detector import registry_weights
+
+    return registry_weights(arch)
 
 
 class FasterRCNNDetector:

@@ -49,7 +49,6 @@ import torch.nn.functional as nnf
 from torch import nn
 
 from slam.errors import ConfigError
-from slam.paths import shared_dir
 
 logger = logging.getLogger(__name__)
 
@@ -70,12 +69,8 @@ INPUT_HW = (240, 320)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 
-SHARED_WEIGHTS_DIR = shared_dir() / "weights"
-_DEFAULT_WEIGHT_FILES = {
-    "alexnet": ("alexnet-owt-7be5be79.pth",),
-    "mobilenet_v2": ("mobilenet_v2-b0353104.pth", "mobilenet_v2-7ebf99e0.pth"),
-}
-_SHARED_WEIGHT_FILES = {"mobilenet_v2": SHARED_WEIGHTS_DIR / "imagenet_mobilenet_v2" / "mobilenet_v2_imagenet_features.pth"}
+REGISTRY_WEIGHTS = {"alexnet": "imagenet_alexnet", "mobilenet_v2": "imagenet_mobilenet_v2"}
+"""The ``nets.weights`` entry of each backbone's ImageNet trunk (found locally; ``semslam weights fetch``)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -265,14 +260,13 @@ def _resolve_weights(backbone: str, weights: str | Path | None) -> Path | None:
         if not path.is_file():
             raise ConfigError(f"{path}: {backbone} weights file not found")
         return path
-    candidates = []
-    if backbone in _SHARED_WEIGHT_FILES:
-        candidates.append(_SHARED_WEIGHT_FILES[backbone])
-    hub = Path(torch.hub.get_dir()) / "checkpoints"
-    candidates += [hub / name for name in _DEFAULT_WEIGHT_FILES[backbone]]
-    for path in candidates:
-        if path.is_file():
-            return path
+    from nets.weights import candidates as weight_candidates, entry, locate
+
+    name = REGISTRY_WEIGHTS[backbone]
+    path = locate(name)
+    if path is not None:
+        return path
+    candidates = [p for _, p in weight_candidates(entry(name))]
     logger.warning(
         "no ImageNet %s weights found (looked in %s): the trunk is RANDOMLY INITIALISED; "
         "figures from it describe an untrained network",
@@ -363,7 +357,7 @@ class MetricNet(nn.Module):
             (default features.17: 320 x 8 x 10 at 240x320).
         grid: patches per side for the patch variants (2 = the seed's 2x2; 3 = MetricNet_3x3).
         variant: one of ``VARIANTS`` (see the module docstring).
-        weights: None = the ImageNet file from ../shared/weights or the torch hub cache, else random
+        weights: None = the registry's ImageNet file (``nets.weights``, found locally), else random
             with a warning; "random" = random on purpose; a path = that torchvision checkpoint.
     """
 

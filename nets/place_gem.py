@@ -1,7 +1,7 @@
 """GeM-pooled ImageNet MobileNetV2 features: a place encoder for loop closing that needs no training.
 
 The baseline that closes loops before MetricNet is trained: torchvision's MobileNetV2 trunk
-(``features``, the ImageNet weights in ``../shared/weights/imagenet_mobilenet_v2``), generalised-mean
+(``features``, the registry's ImageNet weights ``imagenet_mobilenet_v2``: see ``nets.weights``), generalised-mean
 pooling (GeM, Radenovic et al. 2018) of its last map, ``g_c = (mean_hw max(F_c, eps)^p)^(1/p)``
 with p = 3, L2-normalised. Scores are cosine similarities, in [0, 1] (the pooled features are
 non-negative), computed against every stored keyframe in one matrix product
@@ -18,11 +18,9 @@ import torch
 
 from slam.errors import ConfigError
 from slam.loop_closing import GlobalDescriptorIndex
-from slam.paths import shared_dir
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-DEFAULT_WEIGHTS = shared_dir() / "weights" / "imagenet_mobilenet_v2" / "mobilenet_v2_imagenet_features.pth"
 
 
 def gem(F: torch.Tensor, p: float = 3.0, eps: float = 1e-6) -> torch.Tensor:
@@ -34,7 +32,8 @@ class GemPlaceEncoder:
     """Place encoder: MobileNetV2 ImageNet features, GeM pooling, cosine scores.
 
     Args:
-        weights_path: torchvision ``mobilenet_v2().features`` state dict (keys ``features.*``).
+        weights_path: torchvision MobileNetV2 state dict (keys ``features.*``; a full torchvision
+            checkpoint works too); None = the registry's ``imagenet_mobilenet_v2`` (fetched on first use).
         device: torch device.
         input_size: (height, width) the images are resized to, pixels.
         p: GeM exponent (1 = average pooling, large = max pooling).
@@ -43,13 +42,17 @@ class GemPlaceEncoder:
     ``query(descriptor) -> (kf_ids (N,) int64, scores (N,) float32)``.
     """
 
-    def __init__(self, weights_path: str | Path = DEFAULT_WEIGHTS, device: str = "cpu",
+    def __init__(self, weights_path: str | Path | None = None, device: str = "cpu",
                  input_size: tuple[int, int] = (240, 320), p: float = 3.0):
         import torchvision
 
+        if weights_path is None:
+            from nets.weights import require
+
+            weights_path = require("imagenet_mobilenet_v2")
         path = Path(weights_path)
         if not path.is_file():
-            raise ConfigError(f"{path}: MobileNetV2 weights not found (see ../shared/weights/imagenet_mobilenet_v2/SOURCE.txt)")
+            raise ConfigError(f"{path}: MobileNetV2 weights not found (`semslam weights fetch imagenet_mobilenet_v2`)")
         state = torch.load(path, map_location="cpu", weights_only=True)
         state = {k.removeprefix("features."): v for k, v in state.items() if k.startswith("features.")}
         features = torchvision.models.mobilenet_v2(weights=None).features

@@ -38,3 +38,7 @@ class DetectorError(SemslamError):
 
 class ExportError(SemslamError):
     """A results folder cannot be exported (missing files, unknown format, unreadable map)."""
+
+
+class WeightsError(SemslamError):
+    """Pretrained weights are unknown, missing offline, fail their checksum, or cannot be downloaded."""

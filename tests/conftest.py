@@ -2,10 +2,35 @@
 
 import hashlib
 import os
+import socket
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+# No test downloads anything: weights are looked up offline (subprocesses inherit this), and any
+# connection beyond the loopback interface fails loudly (the weights tests serve files on 127.0.0.1).
+os.environ["SEMSLAM_OFFLINE"] = "1"
+_LOOPBACK = ("127.0.0.1", "::1", "localhost")
+_real_connect, _real_connect_ex = socket.socket.connect, socket.socket.connect_ex
+
+
+def _check_loopback(sock: socket.socket, address) -> None:
+    if sock.family in (socket.AF_INET, socket.AF_INET6) and address[0] not in _LOOPBACK:
+        raise OSError(f"tests make no network traffic: connection to {address!r} refused")
+
+
+def _connect(self, address):
+    _check_loopback(self, address)
+    return _real_connect(self, address)
+
+
+def _connect_ex(self, address):
+    _check_loopback(self, address)
+    return _real_connect_ex(self, address)
+
+
+socket.socket.connect, socket.socket.connect_ex = _connect, _connect_ex
 
 
 def find_shared_data() -> Path:
