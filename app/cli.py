@@ -374,7 +374,8 @@ def eval_loops_cmd(
     for col in ("variant", "AP", "max recall @ 100 % P"):
         table.add_column(col)
     for name, r in rep["variants"].items():
-        table.add_row(name, f"{r['ap']:.3f}", f"{r['max_recall_at_p100']:.3f}")
+        label = f"{name} (SLAM default)" if name == BOW_VARIANT else name
+        table.add_row(label, f"{r['ap']:.3f}", f"{r['max_recall_at_p100']:.3f}")
     Console().print(table)
     typer.echo(f"PR curves and report: {out_dir}")
 

@@ -54,13 +54,14 @@ class LoopsConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     encoder: Literal["auto", "gem", "metricnet", "orb_bow", "none"] = "auto"
-    """auto: GeM over ImageNet MobileNetV2 features when those weights are found, else no loop closing;
-    gem; metricnet (seed 001; ``checkpoint`` for trained weights); orb_bow: ORB bag of words, DBoW2
-    L1 score (``slam.bow``; ``vocabulary``); none: pose graph without loops."""
+    """auto: the proposer with the best AP on real loop images, today orb_bow (RTAB-Map corridor set,
+    ``semslam eval-loops``: AP 0.650 against GeM 0.494, MetricNet 0.522); gem: GeM over ImageNet
+    MobileNetV2 features; metricnet (seed 001; ``checkpoint`` for trained weights); orb_bow: ORB bag
+    of words, DBoW2 L1 score (``slam.bow``; ``vocabulary``); none: pose graph without loops."""
     vocabulary: str | None = None
-    """ORB vocabulary .npz for orb_bow (default: trained on ../shared images, cached in ~/.cache/semslam)."""
+    """ORB vocabulary .npz for orb_bow (default: the committed weights/orb_vocab_k10_L4.npz)."""
     weights: str | None = None
-    """MobileNetV2 feature weights for gem/metricnet (default: ../shared/weights/imagenet_mobilenet_v2)."""
+    """MobileNetV2 feature weights for gem/metricnet (default: the registry's ``imagenet_mobilenet_v2``)."""
     checkpoint: str | None = None
     """A trained MetricNet checkpoint (``semslam train metricnet``)."""
     graph_mode: Literal["auto", "se3", "sim3"] = "auto"

@@ -87,19 +87,11 @@ def build_place_encoder(cfg: RunConfig):
     lc = cfg.loops
     if lc.encoder == "none":
         return None
-    if lc.encoder in ("auto", "gem"):
-        from nets.place_gem import DEFAULT_WEIGHTS, GemPlaceEncoder
+    if lc.encoder == "gem":
+        from nets.place_gem import GemPlaceEncoder
 
-        path = Path(lc.weights) if lc.weights else DEFAULT_WEIGHTS
-        if not path.is_file():
-            if lc.encoder == "auto":
-                log.warning("no loop closing: place-encoder weights %s not found (see README, Weights)", path)
-                return None
-            from slam.errors import ConfigError
-
-            raise ConfigError(f"{path}: MobileNetV2 weights for the GeM place encoder not found")
-        return GemPlaceEncoder(path)
-    if lc.encoder == "orb_bow":
+        return GemPlaceEncoder(lc.weights)
+    if lc.encoder in ("auto", "orb_bow"):
         from slam.bow import OrbBowPlaceEncoder, OrbVocabulary
 
         return OrbBowPlaceEncoder(OrbVocabulary.load(lc.vocabulary) if lc.vocabulary else None)

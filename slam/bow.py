@@ -27,7 +27,7 @@ from typing import Iterable, Sequence
 import cv2
 import numpy as np
 
-from slam.paths import shared_dir
+from slam.paths import project_weights_dir, shared_dir
 
 log = logging.getLogger(__name__)
 
@@ -103,13 +103,16 @@ class OrbVocabulary:
     """
 
     def __init__(self, centres: np.ndarray, children: np.ndarray, word_of_node: np.ndarray, idf: np.ndarray,
-                 k: int, levels: int, n_train_images: int = 0, n_train_descriptors: int = 0) -> None:
+                 k: int, levels: int, n_train_images: int = 0, n_train_descriptors: int = 0,
+                 sources: Sequence[str] = ()) -> None:
         self.centres = np.asarray(centres, np.uint8)
         self.children = np.asarray(children, np.int32)
         self.word_of_node = np.asarray(word_of_node, np.int32)
         self.idf = np.asarray(idf, np.float32)
         self.k, self.levels = int(k), int(levels)
         self.n_train_images, self.n_train_descriptors = int(n_train_images), int(n_train_descriptors)
+        self.sources = tuple(str(s) for s in sources)
+        """What it was trained on (``name:count`` per image source), when known."""
         self._centre_bits = _bits(self.centres)
 
     @property
@@ -153,13 +156,15 @@ class OrbVocabulary:
         np.savez_compressed(
             path, centres=self.centres, children=self.children, word_of_node=self.word_of_node, idf=self.idf,
             params=np.array([self.k, self.levels, self.n_train_images, self.n_train_descriptors], np.int64),
+            sources=np.array(self.sources, dtype=str),
         )
 
     @classmethod
     def load(cls, path: str | Path) -> "OrbVocabulary":
         with np.load(path) as z:
             k, levels, n_img, n_desc = (int(x) for x in z["params"])
-            return cls(z["centres"], z["children"], z["word_of_node"], z["idf"], k, levels, n_img, n_desc)
+            sources = z["sources"].tolist() if "sources" in z.files else ()
+            return cls(z["centres"], z["children"], z["word_of_node"], z["idf"], k, levels, n_img, n_desc, sources)
 
 
 def train_vocabulary(
@@ -223,9 +228,11 @@ def l1_score(v1: np.ndarray, v2: np.ndarray) -> float:
 
 
 # ----------------------------------------------------------------------------------------------
-# Default vocabulary (trained on the fly, cached outside git)
+# Default vocabulary (committed under weights/; trained and cached when absent)
 
 SHARED = shared_dir()
+PROJECT_VOCABULARY = project_weights_dir() / f"orb_vocab_k{DEFAULT_K}_L{DEFAULT_LEVELS}.npz"
+"""The committed default vocabulary (``semslam train vocabulary`` rebuilds it; weights/MODEL_CARD.md)."""
 
 
 def default_training_images(max_per_source: int = 60) -> tuple[list[np.ndarray], list[str]]:
@@ -265,8 +272,21 @@ def default_training_images(max_per_source: int = 60) -> tuple[list[np.ndarray],
     return images, labels
 
 
+def train_default_vocabulary(k: int = DEFAULT_K, levels: int = DEFAULT_LEVELS, seed: int = 0) -> OrbVocabulary:
+    """Train the default vocabulary on ``default_training_images()`` (never the RTAB-Map loop set)."""
+    images, labels = default_training_images()
+    if not images:
+        raise ValueError("no training images (../shared/data is absent and the synthetic scene failed)")
+    voc = train_vocabulary(images, k, levels, seed=seed)
+    voc.sources = tuple(labels)
+    return voc
+
+
 def default_vocabulary(k: int = DEFAULT_K, levels: int = DEFAULT_LEVELS, cache_dir: str | Path | None = None) -> OrbVocabulary:
-    """The default vocabulary: loaded from ~/.cache/semslam/ (or cache_dir), else trained and cached."""
+    """The default vocabulary: the committed ``PROJECT_VOCABULARY`` (for the default k and levels),
+    else one loaded from ~/.cache/semslam/ (or cache_dir), else trained and cached there."""
+    if (k, levels) == (DEFAULT_K, DEFAULT_LEVELS) and PROJECT_VOCABULARY.is_file():
+        return OrbVocabulary.load(PROJECT_VOCABULARY)
     cache = Path(cache_dir or os.environ.get("SEMSLAM_CACHE", Path.home() / ".cache" / "semslam"))
     images, labels = default_training_images()
     tag = hashlib.sha1(f"{k}-{levels}-{DEFAULT_FEATURES}-{','.join(labels)}".encode()).hexdigest()[:10]
@@ -274,6 +294,7 @@ def default_vocabulary(k: int = DEFAULT_K, levels: int = DEFAULT_LEVELS, cache_d
     if path.is_file():
         return OrbVocabulary.load(path)
     voc = train_vocabulary(images, k, levels)
+    voc.sources = tuple(labels)
     try:
         cache.mkdir(parents=True, exist_ok=True)
         voc.save(path)

@@ -10,6 +10,11 @@ import os
 from pathlib import Path
 
 
+def project_weights_dir() -> Path:
+    """``weights/`` at the repository root: what the project trains itself (committed, see its MODEL_CARD.md)."""
+    return Path(__file__).resolve().parents[1] / "weights"
+
+
 def shared_dir() -> Path:
     """The shared folder (may not exist: callers check and explain what is missing)."""
     env = os.environ.get("SEMSLAM_SHARED")

@@ -129,6 +129,33 @@ def test_rtabmap_loops_with_a_vocabulary_from_kitti(kitti_vocabulary, rtabmap):
     assert average_precision(S[m], gt[m]) > 0.25  # chance 0.084
 
 
+def test_the_default_vocabulary_is_committed_and_never_saw_the_rtabmap_set():
+    from app.config import load_config
+    from app.pipeline import build_place_encoder
+    from slam.bow import PROJECT_VOCABULARY, default_vocabulary
+
+    voc = default_vocabulary()
+    assert PROJECT_VOCABULARY.is_file() and PROJECT_VOCABULARY.stat().st_size < 1_000_000
+    assert (voc.k, voc.levels, voc.n_words) == (10, 4, 9982)
+    assert voc.sources == ("kitti07:60", "nyu:12", "tum_fr1:12", "synthetic:20")
+    assert voc.n_train_images == sum(int(s.split(":")[1]) for s in voc.sources)
+    enc = build_place_encoder(load_config())  # loops.encoder: auto
+    assert isinstance(enc, OrbBowPlaceEncoder) and np.array_equal(enc.voc.centres, voc.centres)
+
+
+def test_rtabmap_loops_with_the_default_vocabulary(rtabmap):
+    """The default proposer on the real corridor loops: measured AP 0.650, max recall@100%P 0.259."""
+    from nets.eval_loops import average_precision, candidate_mask, max_recall_at_full_precision
+    from slam.bow import default_vocabulary
+
+    rgbs, gt = rtabmap
+    enc = OrbBowPlaceEncoder(default_vocabulary())
+    S = bow_score_matrix([enc.encode(r) for r in rgbs])
+    m = candidate_mask(len(rgbs), 10)
+    assert average_precision(S[m], gt[m]) == pytest.approx(0.650, abs=0.005)
+    assert max_recall_at_full_precision(S[m], gt[m]) == pytest.approx(0.259, abs=0.01)
+
+
 def test_bow_imports_no_torch():
     code = "import sys, slam.bow, slam.loop_closing; assert 'torch' not in sys.modules, 'torch imported'"
     subprocess.run([sys.executable, "-c", code], check=True, cwd=Path(__file__).resolve().parents[1])

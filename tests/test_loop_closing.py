@@ -3,8 +3,9 @@
 The depth is the scene's exact depth with noise (std 0.01 z^2) and a scale that drifts slowly
 from 1.0 to 1.3 over the loop, the way a monocular depth network drifts; the back end runs in
 Sim(3) mode. The camera goes once round the loop and 12 frames into a second lap. The place
-encoder is the GeM baseline (ImageNet MobileNetV2) when its weights are in ../shared/weights,
-else the GT-pose oracle (``OraclePlaceEncoder`` in conftest).
+encoder is the default of ``semslam run`` (``loops.encoder: auto``): the ORB bag of words with the
+committed vocabulary (weights/orb_vocab_k10_L4.npz, trained on other images), so these tests need
+no downloaded weights. GeM and MetricNet close the shorter lap below when their weights are found.
 """
 
 from __future__ import annotations
@@ -46,21 +47,15 @@ def room_distance(p: np.ndarray) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def closed_run(oracle_place_encoder):
+def closed_run():
     """The synthetic loop through SlamSystem + Backend (sim3); snapshots of the first correction."""
+    from app.config import load_config
+    from app.pipeline import build_place_encoder
+
     ds = build_dataset("synthetic", None, n_frames=N_LOOP, trajectory="loop", depth_noise_m=0.01, width=320, height=240)
     system = SlamSystem(SlamConfig(), ds.camera, depth_source=DriftingDepth(N_LOOP, SCALE_DRIFT))
-    oracle = None
-    if GEM_WEIGHTS.is_file():
-        import torch
-
-        from nets.place_gem import GemPlaceEncoder
-
-        torch.set_num_threads(1)
-        encoder, name = GemPlaceEncoder(GEM_WEIGHTS, input_size=(120, 160)), "gem"
-    else:
-        encoder = oracle = oracle_place_encoder()
-        name = "oracle"
+    encoder = build_place_encoder(load_config())  # the run's default proposer
+    name = type(encoder).__name__
     records: list[dict] = []
     backend = Backend(BackendConfig(pose_graph=PoseGraphConfig(mode="sim3")), system.frontend, encoder, on_record=records.append)
     system.add_keyframe_listener(backend.on_keyframe)
@@ -83,8 +78,6 @@ def closed_run(oracle_place_encoder):
     for idx, i in enumerate(frames):
         f = ds[i]
         frame = Frame(idx, idx / ds.fps, f.rgb, f.depth_m, f.T_world_cam)
-        if oracle is not None:
-            oracle.register(frame.rgb, frame.T_world_cam)
         gt[idx] = frame.T_world_cam
         result, _ = system.process(frame)
         tracked[idx] = result.T_world_cam

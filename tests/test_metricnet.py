@@ -322,13 +322,17 @@ def test_rtabmap_loops_with_imagenet_mobilenet(tmp_path):
         pytest.skip(f"RTAB-Map loop samples not found at {RTABMAP}")
     if not MOBILENET.is_file():
         pytest.skip(f"ImageNet MobileNetV2 weights not found at {MOBILENET}")
-    r = eval_loops(RTABMAP, ["metricnet", "metricnet_3x3", "pairwise", "gem"], "mobilenet_v2", "features.17", tmp_path)
+    r = eval_loops(RTABMAP, ["metricnet", "metricnet_3x3", "pairwise", "gem", "orb_bow"], "mobilenet_v2", "features.17", tmp_path)
     assert r["n_candidates"] == 2701 and r["n_positives"] == 228  # chance AP = 0.084
     ap = {k: v["ap"] for k, v in r["variants"].items()}
     # Measured: metricnet 0.484, metricnet_3x3 0.522, pairwise 0.498 (2x2 does NOT beat pairwise here).
     assert ap["metricnet"] > 0.46 and ap["metricnet_3x3"] > 0.50
     assert ap["metricnet_3x3"] > ap["pairwise"] + 0.01
     assert r["variants"]["metricnet_3x3"]["max_recall_at_p100"] > 0.15
-    # The SLAM default proposer (GeM, same ImageNet weights) in the same harness: measured 0.4945.
+    # GeM (same ImageNet weights) in the same harness: measured 0.4945.
     assert 0.45 < ap["gem"] < ap["metricnet_3x3"]
+    # The SLAM default proposer (loops.encoder: auto = ORB BoW, committed vocabulary) measures best:
+    # 0.650 AP, 0.259 max recall at 100 % precision.
+    assert ap["orb_bow"] == max(ap.values()) and ap["orb_bow"] > ap["metricnet_3x3"] + 0.1
+    assert r["variants"]["orb_bow"]["max_recall_at_p100"] > r["variants"]["metricnet_3x3"]["max_recall_at_p100"]
     assert (tmp_path / "loops_pr.png").is_file() and (tmp_path / "loops_pr.csv").is_file()
