@@ -24,5 +24,6 @@ fi
 .venv/bin/python -m pip install -q --upgrade pip
 # torch/torchvision first, pinned, so pip takes them from the local disk copy.
 .venv/bin/python -m pip install -q torch==2.14.1 torchvision==0.29.1
-.venv/bin/python -m pip install -q -e .
+# The test extra brings pytest (CI runs the suite from this venv).
+.venv/bin/python -m pip install -q -e ".[test]"
 echo "$want" > "$stamp"
