@@ -172,34 +172,54 @@ def demo(
     _run_with_viewer(cfg, progress, viz, rrd, serve)
 
 
+class TrajFormat(str, Enum):
+    auto = "auto"
+    tum = "tum"
+    kitti = "kitti"
+    euroc = "euroc"
+
+
+class AlignChoice(str, Enum):
+    se3 = "se3"
+    sim3 = "sim3"
+    none = "none"
+
+
 @app.command("eval")
 def eval_cmd(
-    result_dir: Path = typer.Argument(..., help="A results folder (or its `latest` link)."),
-    gt: Optional[Path] = typer.Option(None, "--gt", help="Ground truth in TUM format (default: gt_tum.txt of the run)."),
-    max_dt_s: float = typer.Option(0.01, "--max-dt", help="Timestamp association tolerance (s)."),
+    result: Path = typer.Argument(..., help="A results folder (its poses_tum.txt) or a trajectory file (TUM, KITTI or EuRoC)."),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="Reference trajectory (default: the folder's gt_tum.txt)."),
+    est_format: TrajFormat = typer.Option(TrajFormat.auto, "--format", help="Format of the estimate (auto: from the file)."),
+    gt_format: TrajFormat = typer.Option(TrajFormat.auto, "--gt-format", help="Format of the reference (auto: from the file)."),
+    align_mode: AlignChoice = typer.Option(AlignChoice.se3, "--align", help="Alignment of the headline ATE: se3 (evo -a), sim3 (-as) or none."),
+    max_dt_s: float = typer.Option(0.01, "--max-dt", help="Timestamp association tolerance, seconds."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Write the metrics JSON here (default: <results folder>/eval.json; none for a file)."),
+    plot: bool = typer.Option(False, "--plot", help="Also write trajectory.png and errors.png (into the results folder, or beside --out)."),
 ) -> None:
-    """Evaluate a run's trajectory: ATE (SE(3), Sim(3)), RPE, KITTI drift. Writes eval.json."""
+    """Evaluate a trajectory against a reference, like evo: ATE (SE(3), Sim(3) or none), RPE, KITTI drift."""
     import json
 
     from rich.console import Console
     from rich.table import Table
 
     from slam.errors import EvaluationError
-    from slam.metrics import evaluate, read_tum
+    from slam.trajectory_files import evaluate_files
 
-    est_file = result_dir / "poses_tum.txt" if result_dir.is_dir() else result_dir
-    gt_file = gt or (result_dir / "gt_tum.txt")
+    is_dir = result.is_dir()
+    est_file = result / "poses_tum.txt" if is_dir else result
+    gt_file = gt or (result / "gt_tum.txt" if is_dir else None)
     if not est_file.is_file():
-        raise EvaluationError(f"{est_file}: no trajectory; expected a results folder with poses_tum.txt or a TUM file")
-    if not gt_file.is_file():
-        raise EvaluationError(f"{gt_file}: no ground truth; pass --gt FILE (TUM format)")
-    t_e, P_e = read_tum(est_file)
-    t_g, P_g = read_tum(gt_file)
-    m = evaluate(t_e, P_e, t_g, P_g, max_dt_s=max_dt_s)
-    if result_dir.is_dir():
-        (result_dir / "eval.json").write_text(json.dumps(m, indent=2))
-    t = Table(title=f"eval {est_file}", show_header=False)
+        raise EvaluationError(f"{est_file}: no trajectory; expected a results folder with poses_tum.txt or a trajectory file")
+    if gt_file is None or not gt_file.is_file():
+        raise EvaluationError(f"{gt_file or result}: no ground truth; pass --gt FILE (TUM, KITTI or EuRoC)")
+    m = evaluate_files(est_file, gt_file, est_format.value, gt_format.value, align_mode.value, max_dt_s)
+    json_out = out or (result / "eval.json" if is_dir else None)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(m, indent=2))
+    t = Table(title=f"eval {est_file} ({m['est_format']}) vs {gt_file} ({m['ref_format']})", show_header=False)
     t.add_row("poses matched", str(m["n_matched"]))
+    t.add_row(f"ATE {align_mode.value} rmse", f"{m['ate']['rmse']:.6f} m (mean {m['ate']['mean']:.6f}, max {m['ate']['max']:.6f})")
     t.add_row("ATE SE(3) rmse", f"{m['ate_se3']['rmse']:.6f} m")
     t.add_row("ATE Sim(3) rmse", f"{m['ate_sim3']['rmse']:.6f} m (scale {m['ate_sim3']['scale']:.6f})")
     t.add_row("RPE trans rmse", f"{m['rpe_trans']['rmse']:.6f} m (delta 1 frame)")
@@ -213,6 +233,15 @@ def eval_cmd(
                       f"t_rel {d['t_rel_percent']:.3f} %  r_rel {d['r_rel_deg_per_100m']:.3f} deg/100m")
     t.add_row("path length (gt)", f"{m['path_length_m']:.3f} m")
     Console().print(t)
+    if json_out is not None:
+        typer.echo(f"metrics: {json_out}")
+    if plot:
+        from app.plots import accepted_loops, plot_pair
+
+        plot_dir = result if is_dir else (json_out.parent if json_out is not None else Path("."))
+        loops = accepted_loops(result) if is_dir else []
+        for png in plot_pair(est_file, gt_file, plot_dir, est_format.value, gt_format.value, align_mode.value, max_dt_s, loops):
+            typer.echo(f"plot: {png}")
 
 
 class ExportFormat(str, Enum):

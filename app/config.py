@@ -46,6 +46,8 @@ class OutputConfig(BaseModel):
     """Root of the results folders: ``<out_dir>/<dataset>-<sequence>/<timestamp>/``."""
     map_every_n_keyframes: int = Field(10, ge=1)
     """Rewrite ``map_points.npz`` every this-many keyframes (and at the end)."""
+    plots: bool = True
+    """At the end, write ``trajectory.png`` and ``errors.png`` (``app.plots``) when there is ground truth."""
 
 
 class LoopsConfig(BaseModel):
@@ -55,7 +57,7 @@ class LoopsConfig(BaseModel):
 
     encoder: Literal["auto", "gem", "metricnet", "orb_bow", "none"] = "auto"
     """auto: the proposer with the best AP on real loop images, today orb_bow (RTAB-Map corridor set,
-    ``semslam eval-loops``: AP 0.650 against GeM 0.494, MetricNet 0.522); gem: GeM over ImageNet
+    ``semslam eval-loops``: AP 0.650 against GeM 0.495, MetricNet 0.522); gem: GeM over ImageNet
     MobileNetV2 features; metricnet (seed 001; ``checkpoint`` for trained weights); orb_bow: ORB bag
     of words, DBoW2 L1 score (``slam.bow``; ``vocabulary``); none: pose graph without loops."""
     vocabulary: str | None = None

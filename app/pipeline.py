@@ -237,6 +237,18 @@ class Pipeline:
             summary.metrics = metrics
             writer.metrics(metrics)
         writer.close()
+        if self.cfg.output.plots and summary.metrics and "trajectory" in summary.metrics:
+            _write_plots(writer.dir)
+
+
+def _write_plots(run_dir: Path) -> None:
+    """trajectory.png and errors.png; a figure that cannot be drawn is a warning, never a failed run."""
+    try:
+        from app.plots import plot_run
+
+        plot_run(run_dir)
+    except Exception as e:  # noqa: BLE001 - plotting must not lose a finished run
+        log.warning("no plots: %s", e)
 
 
 class _Bar:
