@@ -263,14 +263,39 @@ def export(
     typer.echo(str(run_export(result_dir, fmt.value, out)))
 
 
+PRESETS = {"kitti": ("kitti_stereo.yaml", "kitti_mono.yaml"), "tum": ("tum_rgbd.yaml",), "euroc": ("euroc_stereo.yaml",),
+           "nyu": ("nyu.yaml",), "folder": ("folder.yaml",), "video": ("folder.yaml",)}
+"""The run presets in configs/ for each loader (README: Running on data)."""
+
+
+def loader_description(cls) -> list[str]:
+    """A loader's docstring summary: its first paragraph, plus the list it introduces when it ends in ':'."""
+    import inspect
+
+    paras = inspect.cleandoc(cls.__doc__ or "").replace("``", "").split("\n\n")
+    lines = [" ".join(paras[0].split())]
+    if lines[0].endswith(":") and len(paras) > 1:
+        lines += ["- " + " ".join(item.split()).removeprefix("- ") for item in paras[1].split("\n- ")]
+    return lines
+
+
 @app.command()
 def datasets() -> None:
-    """List the dataset loaders."""
+    """List the dataset loaders, what each reads and its presets."""
+    import shutil
+    import textwrap
+
     from slam.datasets import available_datasets
 
+    width = max(80, min(120, shutil.get_terminal_size((100, 20)).columns))
     for name, cls in available_datasets().items():
-        doc = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
-        typer.echo(f"{name:10s} {doc}")
+        lines = loader_description(cls)
+        if name in PRESETS:
+            lines.append("presets: " + ", ".join(f"configs/{p}" for p in PRESETS[name]))
+        for k, line in enumerate(lines):
+            wrapped = textwrap.wrap(line, width - 11, subsequent_indent="  " if line.startswith("- ") else "")
+            for j, w in enumerate(wrapped):
+                typer.echo(f"{name if k == 0 and j == 0 else '':10s} {w}")
 
 
 @app.command("dump-config")
@@ -387,7 +412,7 @@ def eval_loops_cmd(
     min_gap: int = typer.Option(10, "--min-gap", help="Only pairs i - j > this count."),
     out_dir: Path = typer.Option(Path("results/eval-loops"), "--out-dir", "-o"),
     bow: bool = typer.Option(True, "--bow/--no-bow", help="Also score the ORB bag-of-words peer (orb_bow)."),
-    bow_vocabulary: Optional[Path] = typer.Option(None, "--bow-vocabulary", help="ORB vocabulary .npz (default: trained on other images, cached)."),
+    bow_vocabulary: Optional[Path] = typer.Option(None, "--bow-vocabulary", help="ORB vocabulary .npz (default: the committed weights/orb_vocab_k10_L4.npz)."),
 ) -> None:
     """Loop detection PR curve, AP and max recall at 100 % precision for every MetricNet variant, GeM and the ORB BoW peer."""
     from nets.eval_loops import ALL_VARIANTS, BOW_VARIANT, GEM_VARIANT, eval_loops
@@ -487,9 +512,26 @@ def train_vocabulary_cmd(
     typer.echo(f"{out}: {voc.n_words} words from {voc.n_train_descriptors} descriptors of {voc.n_train_images} images ({', '.join(voc.sources)})")
 
 
+def _flags_without_type() -> None:
+    """typer 0.29 prints ``<bool>`` as the type of every flag (``--viz/--no-viz <bool>``, ``--help <bool>``),
+    and has no setting to turn it off: flags show no type, like click's own help."""
+    from typer.core import TyperOption
+
+    shown = TyperOption.display_type_rich
+    if getattr(shown, "_semslam", False):
+        return
+
+    def display_type_rich(self, ctx):
+        return None if self.is_flag else shown(self, ctx)
+
+    display_type_rich._semslam = True
+    TyperOption.display_type_rich = display_type_rich
+
+
 def main() -> None:
     from slam.errors import SemslamError
 
+    _flags_without_type()
     try:
         app()
     except SemslamError as e:
