@@ -1,6 +1,6 @@
 """matplotlib figures of results: the trajectory against ground truth, and its errors.
 
-- ``trajectory.png``: top view (the two axes along which the ground truth spreads most), ground
+- ``trajectory.png``: top view (looking down the cameras' mean image-down axis), ground
   truth dashed, the aligned estimate coloured by its position error (APE), start and end marked,
   accepted loops drawn as segments between the two keyframes they join.
 - ``errors.png``: APE over time with its RMSE and median, and the histogram of the RPE over one frame.
@@ -32,10 +32,19 @@ def _pyplot():
     return plt
 
 
-def top_view_axes(ref_xyz: np.ndarray) -> tuple[int, int]:
-    """The two world axes (indices, ascending) along which ref_xyz (N, 3) spreads most: the top view."""
-    spread = np.ptp(ref_xyz, axis=0)
-    a, b = sorted(np.argsort(spread)[-2:].tolist())
+def top_view_axes(ref_poses: np.ndarray) -> tuple[int, int]:
+    """The two world axes (indices, ascending) of the top view of ref_poses (N, 4, 4) T_world_cam.
+
+    "Up" is the world axis closest to the cameras' mean image-down direction (camera y): world y for
+    KITTI (camera frame of the first image), z for TUM's motion-capture frame and the synthetic
+    room. When the cameras roll too much for that to be clear, the axis the path spreads least along.
+    """
+    down = ref_poses[:, :3, 1].mean(axis=0)
+    if np.linalg.norm(down) > 0.5:
+        up = int(np.argmax(np.abs(down)))
+    else:
+        up = int(np.argmin(np.ptp(ref_poses[:, :3, 3], axis=0)))
+    a, b = (k for k in range(3) if k != up)
     return a, b
 
 
@@ -65,7 +74,7 @@ def plot_trajectory(pair: dict, out: Path, loops: list[tuple[float, float]] = ()
     from matplotlib.collections import LineCollection
 
     est, ref, ape = pair["est"][:, :3, 3], pair["ref"][:, :3, 3], pair["ape_m"]
-    a, b = top_view_axes(ref)
+    a, b = top_view_axes(pair["ref"])
     names = "xyz"
     fig, ax = plt.subplots(figsize=(7, 6))
     ax.plot(ref[:, a], ref[:, b], "--", color="0.35", lw=1.2, label="ground truth")
@@ -150,5 +159,6 @@ def plot_run(run_dir: Path, align_mode: str = "se3") -> list[Path]:
     est, gt = run_dir / "poses_tum.txt", run_dir / "gt_tum.txt"
     if not est.is_file() or not gt.is_file():
         return []
-    title = run_dir.parent.name + "/" + run_dir.name if run_dir.name != "latest" else run_dir.resolve().parent.name
+    real = run_dir.resolve()
+    title = f"{real.parent.name}/{real.name}"
     return plot_pair(est, gt, run_dir, "tum", "tum", align_mode, loops=accepted_loops(run_dir), title=title)

@@ -1,4 +1,7 @@
-# KITTI odometry with stereo depth (SGBM): semslam run kitti PATH -s 06 --config configs/kitti_stereo.yaml
+# KITTI odometry, stereo depth (SGBM on image_0 + image_1): the reference run on real images.
+#   semslam run kitti PATH -s 06 --config configs/kitti_stereo.yaml
+dataset:
+  loader: kitti
 slam:
   depth:
     source: stereo

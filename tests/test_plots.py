@@ -11,11 +11,20 @@ from app.plots import accepted_loops, plot_pair, top_view_axes
 from slam.metrics import write_tum
 
 
-def test_top_view_is_the_plane_the_ground_truth_spreads_in():
-    s = np.linspace(0, 2 * np.pi, 50)
-    kitti_like = np.c_[100 * np.cos(s), 0.5 * np.sin(s), 80 * np.sin(s)]  # camera y is down: x-z plane
-    assert top_view_axes(kitti_like) == (0, 2)
-    room = np.c_[np.cos(s), 0.6 * np.sin(s), np.full_like(s, 1.5)]
+def test_top_view_looks_down_the_cameras_image_down_axis():
+    from scipy.spatial.transform import Rotation
+
+    s = np.linspace(0, 1, 50)
+    # KITTI: world = first camera frame (y down); a nearly straight drive that climbs 2 m over 60 m
+    # spreads more in y than in x, yet the top view is x-z.
+    kitti = np.tile(np.eye(4), (50, 1, 1))
+    kitti[:, :3, 3] = np.c_[0.5 * s, -2.0 * s, 60 * s]
+    kitti[:, :3, :3] = Rotation.from_euler("y", 0.3 * s[:, None]).as_matrix()
+    assert top_view_axes(kitti) == (0, 2)
+    # A room with z up: cameras look horizontally, image down = world -z.
+    room = np.tile(np.eye(4), (50, 1, 1))
+    room[:, :3, :3] = Rotation.from_euler("ZX", np.c_[2 * np.pi * s, np.full_like(s, -np.pi / 2)]).as_matrix()
+    assert np.allclose(room[:, 2, 1], -1.0)
     assert top_view_axes(room) == (0, 1)
 
 
