@@ -22,6 +22,7 @@ No torch at import time: only the torchvision path imports it, inside the functi
 from __future__ import annotations
 
 import hashlib
+import http.client
 import logging
 import os
 import re
@@ -293,8 +294,13 @@ def fetch(name: str, progress: Progress | None = None, timeout_s: float = 30.0) 
         raise WeightsError(describe_missing(name) + " ($SEMSLAM_OFFLINE is set: no download)")
     base = mirror()
     if base is not None:
-        return download(f"{base}/{e.name}/{e.file_name}", download_dir() / e.name / e.file_name, e.sha256, e.size_bytes,
+        path = download(f"{base}/{e.name}/{e.file_name}", download_dir() / e.name / e.file_name, e.sha256, e.size_bytes,
                         progress, timeout_s)
+        status = check_file(e, path)  # a torchvision file has no sha256 here: its name's hash prefix
+        if status != "ok":
+            path.unlink()
+            raise WeightsError(f"{base}/{e.name}/{e.file_name}: {status}; the download was deleted")
+        return path
     if e.torchvision:
         return _fetch_torchvision(e, progress)
     if e.url is None:
@@ -361,8 +367,8 @@ def download(url: str, dest: Path, sha256: str | None = None, size_bytes: int | 
                         done += len(block)
                         if progress is not None:
                             progress(done, total)
-            except (OSError, urllib.error.URLError) as ex:
-                raise WeightsError(f"{url}: interrupted after {done} B ({ex}); run again to resume") from None
+            except (OSError, urllib.error.URLError, http.client.HTTPException) as ex:
+                raise WeightsError(f"{url}: interrupted after {done} B ({type(ex).__name__}); run again to resume") from None
             if total is not None and done < total:
                 raise WeightsError(f"{url}: interrupted after {done} of {total} B; run again to resume")
     if sha256 is not None:

@@ -56,15 +56,14 @@ class _Handler(SimpleHTTPRequestHandler):
         body = data[start:]
         self.send_header("Content-Length", str(len(body)))
         self.end_headers()
-        if srv.cut_after is not None:
+        cut = srv.cut_after is not None
+        if cut:
             body, srv.cut_after = body[: srv.cut_after], None  # one interrupted transfer
-            self.wfile.write(body)
+        srv.sent.append(len(body))  # recorded before sending: the client may finish before this thread resumes
+        self.wfile.write(body)
+        if cut:
             self.wfile.flush()
             self.close_connection = True
-            srv.sent.append(len(body))
-            return
-        self.wfile.write(body)
-        srv.sent.append(len(body))
 
 
 @pytest.fixture
@@ -215,7 +214,7 @@ def test_offline_fallback_order_and_no_download(clean_env, fake_entry, serve, mo
     assert srv.requests == []
 
 
-def test_torchvision_hub_file_is_checked_by_its_hash_prefix(clean_env, tmp_path):
+def test_torchvision_hub_file_is_checked_by_its_hash_prefix(clean_env, tmp_path, serve, monkeypatch):
     data = b"not really a checkpoint"
     prefix = hashlib.sha256(data).hexdigest()[:8]
     e = W.register_weights(W.WeightsEntry(
@@ -230,6 +229,18 @@ def test_torchvision_hub_file_is_checked_by_its_hash_prefix(clean_env, tmp_path)
         W._DIGESTS.clear()
         with pytest.raises(WeightsError, match=f"does not start with {prefix}"):
             W.locate("fake_tv")
+        # From a mirror, the same rule: a file whose sha256 does not start with its name's prefix is deleted.
+        (hub / e.torchvision_file).unlink()
+        served = tmp_path / "served" / "fake_tv"
+        served.mkdir(parents=True)
+        (served / e.file_name).write_bytes(data + b"!")
+        base, _ = serve(tmp_path / "served")
+        monkeypatch.setenv("SEMSLAM_WEIGHTS_MIRROR", base)
+        with pytest.raises(WeightsError, match="does not start with.*deleted"):
+            W.fetch("fake_tv")
+        assert not (W.cache_dir() / "fake_tv" / e.file_name).exists()
+        (served / e.file_name).write_bytes(data)
+        assert W.fetch("fake_tv") == W.cache_dir() / "fake_tv" / e.file_name
     finally:
         W.unregister_weights("fake_tv")
 
