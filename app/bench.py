@@ -117,12 +117,14 @@ def bench_frontend(path: Path, sequence: str, ba: bool = True) -> dict:
     Console().print(tab)
     mapper = fe.mapper
     ba_ms = np.array(mapper.ba_ms) if mapper.ba_ms else np.zeros(1)
+    ba_cpu = np.array(mapper.ba_cpu_ms) if mapper.ba_cpu_ms else np.zeros(1)
     out["cost"] = {"frame_ms_median": float(np.median(ms)), "keyframes": len(fe.keyframes),
                    "culled_keyframes": mapper.n_culled_keyframes, "ba_ms_median": float(np.median(ba_ms)),
-                   "ba_ms_p90": float(np.percentile(ba_ms, 90)), "map_points": fe.map.n_alive}
+                   "ba_ms_p90": float(np.percentile(ba_ms, 90)), "ba_cpu_ms_median": float(np.median(ba_cpu)),
+                   "map_points": fe.map.n_alive}
     Console().print(f"keyframes {len(fe.keyframes)} (culled {mapper.n_culled_keyframes}), map points {fe.map.n_alive}, "
-                    f"tracking+mapping {np.median(ms):.0f} ms/frame median, local BA {np.median(ba_ms):.0f} ms median "
-                    f"({np.percentile(ba_ms, 90):.0f} ms p90) per keyframe")
+                    f"tracking+mapping {np.median(ms):.0f} ms/frame median, local BA {np.median(ba_ms):.0f} ms wall "
+                    f"({np.percentile(ba_ms, 90):.0f} ms p90), {np.median(ba_cpu):.0f} ms CPU, median per keyframe")
     return out
 
 

@@ -11,6 +11,7 @@ from typing import Optional
 import typer
 
 from app.viewer_cli import RRD_HELP, SERVE_HELP, VIZ_HELP, bench_viewer_command, view_command
+from app.weights_cli import weights_app
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Monocular semantic SLAM: depth-fed ORB tracking, semantic map, learned loops, rerun.")
@@ -197,13 +198,31 @@ def demo(
     _run_with_viewer(cfg, progress, viz, rrd, serve)
 
 
+class TrajFormat(str, Enum):
+    auto = "auto"
+    tum = "tum"
+    kitti = "kitti"
+    euroc = "euroc"
+
+
+class AlignChoice(str, Enum):
+    se3 = "se3"
+    sim3 = "sim3"
+    none = "none"
+
+
 @app.command("eval")
 def eval_cmd(
-    result_dir: Path = typer.Argument(..., help="A results folder (or its `latest` link)."),
-    gt: Optional[Path] = typer.Option(None, "--gt", help="Ground truth in TUM format (default: gt_tum.txt of the run)."),
-    max_dt_s: float = typer.Option(0.01, "--max-dt", help="Timestamp association tolerance (s)."),
+    result: Path = typer.Argument(..., help="A results folder (its poses_tum.txt) or a trajectory file (TUM, KITTI or EuRoC)."),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="Reference trajectory (default: the folder's gt_tum.txt)."),
+    est_format: TrajFormat = typer.Option(TrajFormat.auto, "--format", help="Format of the estimate (auto: from the file)."),
+    gt_format: TrajFormat = typer.Option(TrajFormat.auto, "--gt-format", help="Format of the reference (auto: from the file)."),
+    align_mode: AlignChoice = typer.Option(AlignChoice.se3, "--align", help="Alignment of the headline ATE: se3 (evo -a), sim3 (-as) or none."),
+    max_dt_s: float = typer.Option(0.01, "--max-dt", help="Timestamp association tolerance, seconds."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Write the metrics JSON here (default: <results folder>/eval.json; none for a file)."),
+    plot: bool = typer.Option(False, "--plot", help="Also write trajectory.png and errors.png (into the results folder, or beside --out)."),
 ) -> None:
-    """Evaluate a run's trajectory: ATE (SE(3), Sim(3)), RPE, KITTI drift. Writes eval.json."""
+    """Evaluate a trajectory against a reference, like evo: ATE (SE(3), Sim(3) or none), RPE, KITTI drift."""
     import json
 
     from rich.console import Console
@@ -212,36 +231,36 @@ def eval_cmd(
     from app.results import read_status
     from slam.errors import EvaluationError, OutputError
     from slam.files import atomic_write_text
-    from slam.metrics import evaluate, read_tum
+    from slam.trajectory_files import evaluate_files
 
     if not (max_dt_s >= 0 and max_dt_s < float("inf")):
         raise EvaluationError(f"--max-dt {max_dt_s}: expected a tolerance in seconds >= 0")
-    if not result_dir.exists():
-        raise EvaluationError(f"{result_dir}: no such results folder or TUM file")
-    est_file = result_dir / "poses_tum.txt" if result_dir.is_dir() else result_dir
-    gt_file = gt or (result_dir / "gt_tum.txt")
+    if not result.exists():
+        raise EvaluationError(f"{result}: no such results folder or trajectory file")
+    is_dir = result.is_dir()
+    est_file = result / "poses_tum.txt" if is_dir else result
+    gt_file = gt or (result / "gt_tum.txt" if is_dir else None)
     if not est_file.is_file():
-        raise EvaluationError(f"{est_file}: no trajectory; expected a results folder with poses_tum.txt or a TUM file")
-    if not gt_file.is_file():
-        raise EvaluationError(f"{gt_file}: no ground truth; pass --gt FILE (TUM format)")
-    t_e, P_e = read_tum(est_file)
-    t_g, P_g = read_tum(gt_file)
-    for f, t_f in ((est_file, t_e), (gt_file, t_g)):
-        if len(t_f) == 0:
-            raise EvaluationError(f"{f}: holds no poses; expected lines 'timestamp tx ty tz qx qy qz qw'")
-    m = evaluate(t_e, P_e, t_g, P_g, max_dt_s=max_dt_s)
-    status = read_status(result_dir) if result_dir.is_dir() else None
+        raise EvaluationError(f"{est_file}: no trajectory; expected a results folder with poses_tum.txt or a trajectory file")
+    if gt_file is None or not gt_file.is_file():
+        raise EvaluationError(f"{gt_file or result}: no ground truth; pass --gt FILE (TUM, KITTI or EuRoC)")
+    m = evaluate_files(est_file, gt_file, est_format.value, gt_format.value, align_mode.value, max_dt_s)
+    status = read_status(result) if is_dir else None
     if status and status.get("status") not in (None, "finished"):
         logging.getLogger("semslam.eval").warning("%s: the run's status is %s%s; these figures cover its %s frames",
-                                                  result_dir, status["status"],
+                                                  result, status["status"],
                                                   f" ({status['error']})" if status.get("error") else "", status.get("frames", "?"))
-    if result_dir.is_dir():
+    json_out = out or (result / "eval.json" if is_dir else None)
+    if json_out is not None:
         try:
-            atomic_write_text(result_dir / "eval.json", json.dumps(m, indent=2))
-        except OutputError as e:
-            logging.getLogger("semslam.eval").warning("%s; the figures are printed only", e)
-    t = Table(title=f"eval {est_file}", show_header=False)
+            json_out.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(json_out, json.dumps(m, indent=2))
+        except (OutputError, OSError) as e:
+            logging.getLogger("semslam.eval").warning("%s: cannot write (%s); the figures are printed only", json_out, e)
+            json_out = None
+    t = Table(title=f"eval {est_file} ({m['est_format']}) vs {gt_file} ({m['ref_format']})", show_header=False)
     t.add_row("poses matched", str(m["n_matched"]))
+    t.add_row(f"ATE {align_mode.value} rmse", f"{m['ate']['rmse']:.6f} m (mean {m['ate']['mean']:.6f}, max {m['ate']['max']:.6f})")
     t.add_row("ATE SE(3) rmse", f"{m['ate_se3']['rmse']:.6f} m")
     t.add_row("ATE Sim(3) rmse", f"{m['ate_sim3']['rmse']:.6f} m (scale {m['ate_sim3']['scale']:.6f})")
     t.add_row("RPE trans rmse", f"{m['rpe_trans']['rmse']:.6f} m (delta 1 frame)")
@@ -255,6 +274,15 @@ def eval_cmd(
                       f"t_rel {d['t_rel_percent']:.3f} %  r_rel {d['r_rel_deg_per_100m']:.3f} deg/100m")
     t.add_row("path length (gt)", f"{m['path_length_m']:.3f} m")
     Console().print(t)
+    if json_out is not None:
+        typer.echo(f"metrics: {json_out}")
+    if plot:
+        from app.plots import accepted_loops, plot_pair
+
+        plot_dir = result if is_dir else (json_out.parent if json_out is not None else Path("."))
+        loops = accepted_loops(result) if is_dir else []
+        for png in plot_pair(est_file, gt_file, plot_dir, est_format.value, gt_format.value, align_mode.value, max_dt_s, loops):
+            typer.echo(f"plot: {png}")
 
 
 class ExportFormat(str, Enum):
@@ -276,14 +304,39 @@ def export(
     typer.echo(str(run_export(result_dir, fmt.value, out)))
 
 
+PRESETS = {"kitti": ("kitti_stereo.yaml", "kitti_mono.yaml"), "tum": ("tum_rgbd.yaml",), "euroc": ("euroc_stereo.yaml",),
+           "nyu": ("nyu.yaml",), "folder": ("folder.yaml",), "video": ("folder.yaml",)}
+"""The run presets in configs/ for each loader (README: Running on data)."""
+
+
+def loader_description(cls) -> list[str]:
+    """A loader's docstring summary: its first paragraph, plus the list it introduces when it ends in ':'."""
+    import inspect
+
+    paras = inspect.cleandoc(cls.__doc__ or "").replace("``", "").split("\n\n")
+    lines = [" ".join(paras[0].split())]
+    if lines[0].endswith(":") and len(paras) > 1:
+        lines += ["- " + " ".join(item.split()).removeprefix("- ") for item in paras[1].split("\n- ")]
+    return lines
+
+
 @app.command()
 def datasets() -> None:
-    """List the dataset loaders."""
+    """List the dataset loaders, what each reads and its presets."""
+    import shutil
+    import textwrap
+
     from slam.datasets import available_datasets
 
+    width = max(80, min(120, shutil.get_terminal_size((100, 20)).columns))
     for name, cls in available_datasets().items():
-        doc = (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else ""
-        typer.echo(f"{name:10s} {doc}")
+        lines = loader_description(cls)
+        if name in PRESETS:
+            lines.append("presets: " + ", ".join(f"configs/{p}" for p in PRESETS[name]))
+        for k, line in enumerate(lines):
+            wrapped = textwrap.wrap(line, width - 11, subsequent_indent="  " if line.startswith("- ") else "")
+            for j, w in enumerate(wrapped):
+                typer.echo(f"{name if k == 0 and j == 0 else '':10s} {w}")
 
 
 @app.command("dump-config")
@@ -417,7 +470,7 @@ def eval_loops_cmd(
     min_gap: int = typer.Option(10, "--min-gap", help="Only pairs i - j > this count."),
     out_dir: Path = typer.Option(Path("results/eval-loops"), "--out-dir", "-o"),
     bow: bool = typer.Option(True, "--bow/--no-bow", help="Also score the ORB bag-of-words peer (orb_bow)."),
-    bow_vocabulary: Optional[Path] = typer.Option(None, "--bow-vocabulary", help="ORB vocabulary .npz (default: trained on other images, cached)."),
+    bow_vocabulary: Optional[Path] = typer.Option(None, "--bow-vocabulary", help="ORB vocabulary .npz (default: the committed weights/orb_vocab_k10_L4.npz)."),
 ) -> None:
     """Loop detection PR curve, AP and max recall at 100 % precision for every MetricNet variant, GeM and the ORB BoW peer."""
     from nets.eval_loops import ALL_VARIANTS, BOW_VARIANT, GEM_VARIANT, eval_loops
@@ -434,7 +487,8 @@ def eval_loops_cmd(
     for col in ("variant", "AP", "max recall @ 100 % P"):
         table.add_column(col)
     for name, r in rep["variants"].items():
-        table.add_row(name, f"{r['ap']:.3f}", f"{r['max_recall_at_p100']:.3f}")
+        label = f"{name} (SLAM default)" if name == BOW_VARIANT else name
+        table.add_row(label, f"{r['ap']:.3f}", f"{r['max_recall_at_p100']:.3f}")
     Console().print(table)
     typer.echo(f"PR curves and report: {out_dir}")
 
@@ -499,6 +553,38 @@ def bench_detectors_cmd(images: Optional[Path] = typer.Argument(None, help="Fold
 
 app.command("view")(view_command)
 bench_app.command("viewer")(bench_viewer_command)
+app.add_typer(weights_app, name="weights")
+
+
+@train_app.command("vocabulary")
+def train_vocabulary_cmd(
+    out: Path = typer.Option(Path("weights/orb_vocab_k10_L4.npz"), "--out", "-o", help="Where to write the vocabulary .npz."),
+    k: int = typer.Option(10, "--k", help="Branching factor of the vocabulary tree."),
+    levels: int = typer.Option(4, "--levels", help="Depth of the tree (at most k^levels words)."),
+) -> None:
+    """The ORB bag-of-words vocabulary (slam.bow) on KITTI 07, NYU, TUM fr1 and synthetic frames, never the RTAB-Map set."""
+    from slam.bow import train_default_vocabulary
+
+    voc = train_default_vocabulary(k, levels)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    voc.save(out)
+    typer.echo(f"{out}: {voc.n_words} words from {voc.n_train_descriptors} descriptors of {voc.n_train_images} images ({', '.join(voc.sources)})")
+
+
+def _flags_without_type() -> None:
+    """typer 0.29 prints ``<bool>`` as the type of every flag (``--viz/--no-viz <bool>``, ``--help <bool>``),
+    and has no setting to turn it off: flags show no type, like click's own help."""
+    from typer.core import TyperOption
+
+    shown = TyperOption.display_type_rich
+    if getattr(shown, "_semslam", False):
+        return
+
+    def display_type_rich(self, ctx):
+        return None if self.is_flag else shown(self, ctx)
+
+    display_type_rich._semslam = True
+    TyperOption.display_type_rich = display_type_rich
 
 
 def main() -> None:
@@ -511,6 +597,7 @@ def main() -> None:
 
     from slam.errors import SemslamError
 
+    _flags_without_type()
     try:
         rc = app(standalone_mode=False, prog_name="semslam")
     except typer.Abort:

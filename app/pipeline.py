@@ -149,17 +149,13 @@ def build_place_encoder(cfg: RunConfig):
     lc = cfg.loops
     if lc.encoder == "none":
         return None
-    if lc.encoder in ("auto", "gem"):
-        from nets.place_gem import DEFAULT_WEIGHTS, GemPlaceEncoder
+    if lc.encoder == "gem":
+        from nets.place_gem import GemPlaceEncoder
 
-        path = Path(lc.weights) if lc.weights else DEFAULT_WEIGHTS
-        if not path.is_file():
-            if lc.encoder == "auto" and not lc.weights:
-                log.warning("no loop closing: place-encoder weights %s not found (see README, Weights)", path)
-                return None
-            raise ConfigError(f"{path}: MobileNetV2 weights for the GeM place encoder not found")
-        return _load_weights(GemPlaceEncoder, path, "MobileNetV2 weights for the GeM place encoder")
-    if lc.encoder == "orb_bow":
+        if lc.weights:
+            return _load_weights(GemPlaceEncoder, lc.weights, "MobileNetV2 weights for the GeM place encoder")
+        return GemPlaceEncoder(None)
+    if lc.encoder in ("auto", "orb_bow"):
         from slam.bow import OrbBowPlaceEncoder, OrbVocabulary
 
         vocabulary = _load_weights(OrbVocabulary.load, lc.vocabulary, "an ORB vocabulary .npz") if lc.vocabulary else None
@@ -380,6 +376,8 @@ class Pipeline:
             writer.metrics(metrics)
         except OutputError as e:
             log.debug("metrics.json not written: %s", e)
+        if self.cfg.output.plots and summary.metrics and "trajectory" in summary.metrics:
+            _write_plots(writer.dir)
         writer.close()
         return error
 
@@ -439,6 +437,16 @@ def _check_depth_source(cfg: RunConfig, ds: Dataset) -> None:
     if src == "stereo" and not ds.has_stereo:
         alt = " or ".join(can + ["--depth net --depth-weights PATH"])
         raise DepthError(f"{ds.loader_name}: the dataset has no rectified stereo pair; use {alt}")
+
+
+def _write_plots(run_dir: Path) -> None:
+    """trajectory.png and errors.png; a figure that cannot be drawn is a warning, never a failed run."""
+    try:
+        from app.plots import plot_run
+
+        plot_run(run_dir)
+    except Exception as e:  # noqa: BLE001 - plotting must not lose a finished run
+        log.warning("no plots: %s", e)
 
 
 class _Bar:

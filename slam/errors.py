@@ -42,3 +42,7 @@ class ExportError(SemslamError):
 
 class OutputError(SemslamError):
     """A results folder, output file or viewer recording cannot be created or written (read-only, full, not a folder)."""
+
+
+class WeightsError(SemslamError):
+    """Pretrained weights are unknown, missing offline, fail their checksum, or cannot be downloaded."""
