@@ -348,7 +348,7 @@ SWEEP = {
     "eval-binary-trajectory": (lambda t: ["eval", _file(t, "p.txt", b"\xff\xfe\x00"), "--gt", _file(t, "g.txt", "1 0 0 0 0 0 0 1\n")],
                                ("p.txt: not a text file",)),
     "eval-bad-line": (lambda t: ["eval", _file(t, "p.txt", "1 2 3\n"), "--gt", _file(t, "g.txt", "1 0 0 0 0 0 0 1\n")],
-                      ("p.txt:1: a TUM line needs 8 numbers, found 3",)),
+                      ("p.txt: first data line has 3 values", "expected 8 (TUM)")),
     "eval-few-matches": (lambda t: ["eval", _file(t, "p.txt", "1 0 0 0 0 0 0 1\n"), "--gt", _file(t, "g.txt", "5 0 0 0 0 0 0 1\n")],
                          ("no matching timestamps", "within 0.01 s")),
     "export-missing": (lambda t: ["export", t / "nope"], ("nope: results folder not found",)),
