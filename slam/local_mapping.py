@@ -79,8 +79,12 @@ class LocalMappingConfig(BaseModel):
     """... that many other keyframes, at the same or a finer scale."""
     stereo_disparity_sigma: float = Field(1.0, gt=0)
     """Stereo depth: disparity sigma as a multiple of the keypoint's sigma (ORB-SLAM2: 1)."""
-    depth_sigma_rel: float = Field(0.1, ge=0)
-    """Learned depth: relative depth noise (sigma_z = this * z) for BA's depth term."""
+    depth_sigma_rel: float = Field(2.0, ge=0)
+    """Learned depth: relative depth sigma (sigma_z = this * z) of BA's depth term. A network's errors
+    are not independent per frame (its scale drifts), so its depth should seed points and give the
+    scale on average while triangulation decides: on the synthetic loop with learned-like drifting
+    depth (noise 0.01 z^2, scale 1 -> 1.3, 150 frames) the Sim(3) ATE was 0.077 / 0.066 / 0.059 /
+    0.053 / 0.024 / 0.044 m at 0.1 / 0.3 / 0.5 / 1 / 2 / 5 (0.069 m without BA)."""
 
 
 class LocalMapper:
