@@ -31,19 +31,22 @@ def detect_format(path: str | os.PathLike) -> str:
     p = Path(path)
     if not p.is_file():
         raise EvaluationError(f"{p}: trajectory file not found")
-    with open(p) as f:
-        for line in f:
-            s = line.strip()
-            if not s or s.startswith("#"):
-                continue
-            if "," in s:
-                return "euroc"
-            n = len(s.split())
-            if n == 8:
-                return "tum"
-            if n == 12:
-                return "kitti"
-            raise EvaluationError(f"{p}: first data line has {n} values; expected 8 (TUM), 12 (KITTI) or a EuRoC CSV")
+    try:
+        lines = p.read_text().splitlines()
+    except UnicodeDecodeError:
+        raise EvaluationError(f"{p}: not a text file; expected a TUM, KITTI or EuRoC trajectory") from None
+    for line in lines:
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        if "," in s:
+            return "euroc"
+        n = len(s.split())
+        if n == 8:
+            return "tum"
+        if n == 12:
+            return "kitti"
+        raise EvaluationError(f"{p}: first data line has {n} values; expected 8 (TUM), 12 (KITTI) or a EuRoC CSV")
     raise EvaluationError(f"{p}: no poses in the file")
 
 
