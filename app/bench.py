@@ -87,18 +87,17 @@ def bench_frontend(path: Path, sequence: str, ba: bool = True) -> dict:
     cfg = FrontendConfig.model_validate({"mapping": {"ba": {"enabled": ba}}})
     fe = Frontend(cfg, ds.camera, depth_kind="stereo")
     base = FrameToFrameOdometry(ds.camera)
-    rel, bl, states, ms = [], [], [], []
+    traj, bl, states, ms = _FinalTrajectory(fe), [], [], []
     for i in range(len(ds)):
         frame = ds[i]
         d = source.depth(frame)
         t0 = time.perf_counter()
         r = fe.track(i, frame.timestamp_s, frame.rgb, d)
         ms.append((time.perf_counter() - t0) * 1000)
-        kf = fe.keyframes[-1]
-        rel.append((kf.id, inv_se3(kf.T_world_cam) @ r.T_world_cam))
+        traj.add(r)
         states.append(r.state)
         bl.append(base.track(frame.rgb, d))
-    est = np.array([fe.keyframes[k].T_world_cam @ T for k, T in rel])
+    est = traj.poses()
     t, gt = ds.timestamps_s, ds.gt_poses
     out = {}
     label = "semslam frontend"
@@ -128,6 +127,22 @@ def bench_frontend(path: Path, sequence: str, ba: bool = True) -> dict:
     return out
 
 
+class _FinalTrajectory:
+    """Each frame relative to the newest keyframe when it was tracked, composed with that keyframe's
+    final pose (what ``Backend.trajectory`` does in a run, without a pose graph)."""
+
+    def __init__(self, fe: Frontend):
+        self.fe, self._rel = fe, []
+
+    def add(self, result) -> None:
+        kf = self.fe.keyframes[-1]
+        self._rel.append((kf.id, inv_se3(kf.T_world_cam) @ result.T_world_cam))
+
+    def poses(self) -> np.ndarray:
+        """(N, 4, 4) float64 T_world_cam of every frame added."""
+        return np.array([self.fe.keyframes[k].T_world_cam @ T for k, T in self._rel])
+
+
 class DriftingDepth:
     """Stand-in for learned depth (not a network): the synthetic scene's depth, noisy as the scene's
     ``depth_noise_m`` makes it, times a scale that drifts linearly from 1 to 1 + ``drift`` over
@@ -155,13 +170,12 @@ def track_synthetic(n_frames: int, depth_noise_m: float, drift: float, ba: bool,
     src = DriftingDepth(n_frames, drift) if drift else SensorDepth(DepthConfig())
     cfg = FrontendConfig.model_validate({"mapping": {"ba": {"enabled": ba}}})
     fe = Frontend(cfg, ds.camera, depth_kind="net" if drift else "sensor")
-    rel, states = [], []
+    traj, states = _FinalTrajectory(fe), []
     for f in ds:
         r = fe.track(f.index, f.timestamp_s, f.rgb, src.depth(f))
-        kf = fe.keyframes[-1]
-        rel.append((kf.id, inv_se3(kf.T_world_cam) @ r.T_world_cam))
+        traj.add(r)
         states.append(r.state)
-    est = np.array([fe.keyframes[k].T_world_cam @ T for k, T in rel])
+    est = traj.poses()
     m = evaluate(ds.timestamps_s, est, ds.timestamps_s, ds.gt_poses)
     return {"ate_se3": m["ate_se3"]["rmse"], "ate_sim3": m["ate_sim3"]["rmse"], "scale": m["ate_sim3"]["scale"],
             "tracked": sum(s in ("OK", "INIT") for s in states), "frames": len(states), "keyframes": len(fe.keyframes),
