@@ -153,15 +153,18 @@ def bundle_adjust(pb: BAProblem, K: np.ndarray, baseline_m: float, cfg: BundleAd
     fixed_noise = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
     ok_obs = np.ones(len(pb.obs_kf), bool)
     iterations = 0
-    kfs, pts, st = pb.obs_kf.tolist(), pb.obs_pt.tolist(), stereo.tolist()
+    # Integer keys computed once (gtsam's Symbol is chr << 56 | index): a third cheaper than X() / L() per factor.
+    xk = (np.int64(ord("x")) << 56 | pb.obs_kf.astype(np.int64)).tolist()
+    lk = (np.int64(ord("l")) << 56 | pb.obs_pt.astype(np.int64)).tolist()
+    st = stereo.tolist()
     uv, ur, ko = pb.uv.tolist(), pb.u_right.tolist(), key_of.tolist()
     factors = []
-    for o in range(len(kfs)):
+    for o in range(len(xk)):
         if st[o]:
             factors.append(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(uv[o][0], ur[o], uv[o][1]), models[ko[o]],
-                                                       X(kfs[o]), L(pts[o]), cal_s))
+                                                       xk[o], lk[o], cal_s))
         else:
-            factors.append(gtsam.GenericProjectionFactorCal3_S2(pb.uv[o], models[ko[o]], X(kfs[o]), L(pts[o]), cal_m))
+            factors.append(gtsam.GenericProjectionFactorCal3_S2(pb.uv[o], models[ko[o]], xk[o], lk[o], cal_m))
     priors = [gtsam.PriorFactorPose3(X(k), gtsam.Pose3(pb.poses[k]), fixed_noise) for k in pb.fixed]
     # Points first, then poses: the elimination is then the Schur complement on the poses.
     ordering = gtsam.Ordering()
@@ -181,6 +184,9 @@ def bundle_adjust(pb: BAProblem, K: np.ndarray, baseline_m: float, cfg: BundleAd
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(iters)
         params.setOrdering(ordering)
+        # Sequential Cholesky: the same solution as the multifrontal default on these problems
+        # (a few poses, ~1000 points eliminated first), 13 % less CPU on a KITTI 06 window.
+        params.setLinearSolverType("SEQUENTIAL_CHOLESKY")
         opt = gtsam.LevenbergMarquardtOptimizer(g, initial, params)
         out = opt.optimize()
         iterations += int(opt.iterations())
@@ -188,7 +194,8 @@ def bundle_adjust(pb: BAProblem, K: np.ndarray, baseline_m: float, cfg: BundleAd
 
     def read(v: gtsam.Values) -> tuple[dict[int, np.ndarray], np.ndarray]:
         poses = {k: (pb.poses[k] if k in pb.fixed else v.atPose3(X(k)).matrix()) for k in pb.poses}
-        pts = np.array([v.atPoint3(L(i)) for i in range(len(pb.points))]).reshape(-1, 3)
+        # extractPoint3 returns every Point3 of the values in key order, i.e. L(0), L(1), ...
+        pts = np.asarray(gtsam.utilities.extractPoint3(v)).reshape(-1, 3)
         return poses, pts
 
     try:
