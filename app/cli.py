@@ -18,9 +18,11 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_
 
 
 class DepthChoice(str, Enum):
+    auto = "auto"
     sensor = "sensor"
     stereo = "stereo"
     net = "net"
+    mono = "mono"
 
 
 def _version(value: bool) -> None:
@@ -143,7 +145,7 @@ def run(
     dataloader: str = typer.Argument(..., help="Dataset loader (see `semslam datasets`)."),
     path: Optional[Path] = typer.Argument(None, help="Dataset path."),
     sequence: Optional[str] = typer.Option(None, "--sequence", "-s", help="Sequence (KITTI: 00..21)."),
-    depth: Optional[DepthChoice] = typer.Option(None, "--depth", help="Depth source: sensor, stereo or net."),
+    depth: Optional[DepthChoice] = typer.Option(None, "--depth", help="Depth source: auto (default: sensor, else stereo, else the network when weights are given, else mono), sensor, stereo, net or mono (no depth: two-view initialisation, triangulation)."),
     depth_weights: Optional[Path] = typer.Option(None, "--depth-weights", help="Depth network weights (--depth net)."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config overriding the defaults."),
     n_frames: Optional[int] = typer.Option(None, "--n-frames", "-n", help="Process at most this many frames."),

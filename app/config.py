@@ -14,6 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from maps.semantic_map import SemanticConfig
 from nets.detector import DetectorConfig
 from slam.backend import BackendConfig
+from slam.depth import DepthConfig
 from slam.errors import ConfigError
 from slam.system import SlamConfig
 
@@ -71,7 +72,8 @@ class LoopsConfig(BaseModel):
     checkpoint: str | None = None
     """A trained MetricNet checkpoint (``semslam train metricnet``)."""
     graph_mode: Literal["auto", "se3", "sim3"] = "auto"
-    """auto: Sim(3) when depth comes from the learned net (its scale drifts), SE(3) for sensor/stereo.
+    """auto: Sim(3) when depth comes from the learned net (its scale drifts) or there is none (mono:
+    the scale drifts too), SE(3) for sensor/stereo.
     Overrides ``backend.pose_graph.mode``."""
 
 
@@ -82,8 +84,8 @@ class RunConfig(BaseModel):
 
     dataset: DatasetConfig = DatasetConfig()
     """Input data."""
-    slam: SlamConfig = SlamConfig()
-    """Geometric core: depth source and frontend."""
+    slam: SlamConfig = SlamConfig(depth=DepthConfig(source="auto"))
+    """Geometric core: depth source (``auto`` by default: sensor, stereo, the network, else mono) and frontend."""
     output: OutputConfig = OutputConfig()
     """Results folder."""
     detector: DetectorConfig = DetectorConfig()

@@ -23,6 +23,7 @@ from app.config import RunConfig, dump_config
 from app.results import ResultsWriter, make_run_dir, point_latest
 from app.viewer import NullViewer, Viewer
 from slam.backend import Backend
+from slam.depth import resolve_depth_source
 from slam.datasets import Dataset, build_dataset
 from slam.errors import ConfigError, DepthError, OutputError, SemslamError
 from slam.files import describe_os_error
@@ -179,12 +180,18 @@ class Pipeline:
             raise SemslamError(f"--start {d.start} is past the end of the sequence ({n} frames)")
         stop = n if d.n_frames is None else min(n, d.start + d.n_frames)
         self.indices = range(d.start, stop)
+        depth = cfg.slam.depth
+        resolved = resolve_depth_source(depth.source, self.dataset.has_depth, self.dataset.has_stereo, depth.weights)
+        if resolved != depth.source:
+            log.info("depth auto: %s", resolved)
+            cfg = cfg.model_copy(update={"slam": cfg.slam.model_copy(update={"depth": depth.model_copy(update={"source": resolved})})})
+            self.cfg = cfg
         _check_depth_source(cfg, self.dataset)
         self.system = SlamSystem(cfg.slam, self.dataset.camera, predictor=build_predictor(cfg))
         self.semantic = build_semantic_map(cfg, self.dataset.camera, self.system)
         mode = cfg.loops.graph_mode
         if mode == "auto":
-            mode = "sim3" if cfg.slam.depth.source == "net" else "se3"
+            mode = "sim3" if cfg.slam.depth.source in ("net", "mono") else "se3"
         bcfg = cfg.backend.model_copy(update={"pose_graph": cfg.backend.pose_graph.model_copy(update={"mode": mode})})
         self._writer: ResultsWriter | None = None
         self.backend = Backend(bcfg, self.system.frontend, build_place_encoder(cfg), on_record=self._on_loop)
@@ -194,6 +201,8 @@ class Pipeline:
         self.viewer = viewer or NullViewer()
         self.trajectory: list[tuple[int, float, np.ndarray]] = []
         """Per frame: (index, timestamp_s, T_world_cam as tracked); corrected poses come from the back end."""
+        self._before_init: set[int] = set()
+        """Frames before the map started (``WAIT``): they have no pose and stay out of the evaluation."""
 
     def _on_loop(self, row: dict) -> None:
         if self._writer is not None:
@@ -269,7 +278,9 @@ class Pipeline:
                             kf_flushed, t_flush = len(kfs), time.perf_counter()
                     summary.n_frames += 1
                     summary.n_lost += result.state == "LOST"
-                    summary.n_before_init += result.state == "WAIT"
+                    if result.state == "WAIT":
+                        summary.n_before_init += 1
+                        self._before_init.add(i)
                     if summary.n_frames == 1:
                         point_latest(run_dir)
                     if time.perf_counter() - t_flush > cfg.output.status_every_s:
@@ -319,7 +330,8 @@ class Pipeline:
                 "interrupted": summary.interrupted, "frames": summary.n_frames,
                 "frames_planned": len(self.indices), "frames_tracked": summary.n_tracked,
                 "frames_before_init": summary.n_before_init, "lost_frames": summary.n_lost,
-                "keyframes": len(self.system.keyframes), "map_points": self.system.frontend.map.n_alive}
+                "keyframes": len(self.system.keyframes), "map_points": self.system.frontend.map.n_alive,
+                "depth_source": self.cfg.slam.depth.source, "init_frame": self.system.frontend.init_frame}
 
     def _judge(self, summary: RunSummary) -> None:
         """A run that ran to the end but never initialised or tracked too little is "failed"."""
@@ -327,7 +339,12 @@ class Pipeline:
         if summary.status != "finished" or n == 0:
             return
         counts = f"{summary.n_before_init} before initialisation, {summary.n_lost} lost"
-        if summary.n_keyframes == 0:
+        if summary.n_keyframes == 0 and cfg.slam.depth.source == "mono":
+            summary.status = "failed"
+            summary.error = (f"tracking never started: no two of the {n} frames gave a monocular initialisation "
+                             f"(too little texture or parallax, or a camera that only rotates?); the last attempt: "
+                             f"{self.system.frontend.initializer.last_reason or 'no reference frame'}")
+        elif summary.n_keyframes == 0:
             need = cfg.slam.frontend.min_init_points
             summary.status = "failed"
             summary.error = (f"tracking never started: none of the {n} frames had the {need} keypoints with valid "
@@ -394,11 +411,14 @@ class Pipeline:
         ds = self.dataset
         if ds.gt_poses is not None and summary.n_frames >= 3:
             sl = slice(self.indices.start, self.indices.start + summary.n_frames)
+            # Frames before initialisation have no pose: the evaluation covers the frames after it.
+            has_pose = np.array([i not in self._before_init for i, _, _ in self.trajectory])
+            gt_t, gt_P = ds.timestamps_s[sl][has_pose], ds.gt_poses[sl][has_pose]
             try:
-                metrics["trajectory"] = evaluate(ts, poses, ds.timestamps_s[sl], ds.gt_poses[sl])
+                metrics["trajectory"] = evaluate(ts[has_pose], poses[has_pose], gt_t, gt_P)
                 if self.backend.n_corrections:
                     t_tr, P_tr = self.tracked_poses()
-                    metrics["trajectory_before_loops"] = evaluate(t_tr, P_tr, ds.timestamps_s[sl], ds.gt_poses[sl])
+                    metrics["trajectory_before_loops"] = evaluate(t_tr[has_pose], P_tr[has_pose], gt_t, gt_P)
             except SemslamError as e:
                 log.warning("evaluation failed: %s", e)
         metrics["mapping"] = sysm.frontend.mapper.summary()

@@ -175,8 +175,11 @@ class SemanticMap:
         class_ev = np.zeros(len(pid), bool)
         rejected = np.zeros(len(pid), bool)
         in_box_any = np.zeros(len(pid), bool)
-        has_d = feats.depth_m > 0
-        all_uv, all_z = feats.uv_raw[has_d].astype(np.float64), feats.depth_m[has_d].astype(np.float64)
+        # The depth of every keypoint that has one: measured, else its map point's (monocular).
+        kz = feats.depth_m.astype(np.float64).copy()
+        kz[obs] = np.where(kz[obs] > 0, kz[obs], z)
+        has_d = kz > 0
+        all_uv, all_z = feats.uv_raw[has_d].astype(np.float64), kz[has_d]
         for j in range(len(dets)):
             box, lab, s = dets.boxes_xyxy[j].astype(np.float64), int(labels[j]), float(dets.scores[j])
             inside = _inside(uv, box, None if dets.masks is None else dets.masks[j])

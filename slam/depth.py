@@ -45,8 +45,11 @@ class DepthConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    source: Literal["sensor", "stereo", "net"] = "sensor"
-    """sensor: the dataset's depth; stereo: SGBM on rectified pairs; net: the learned depth network."""
+    source: Literal["auto", "sensor", "stereo", "net", "mono"] = "sensor"
+    """auto (the default of ``semslam run``): the best the dataset offers (``resolve_depth_source``,
+    resolved by the app against the dataset); sensor: the dataset's depth;
+    stereo: SGBM on rectified pairs; net: the learned depth network; mono: no depth at all (two-view
+    initialisation and triangulation, scale arbitrary)."""
     min_depth_m: float = Field(0.1, gt=0)
     """Depths below this are masked as invalid."""
     max_depth_m: float = Field(40.0, gt=0)
@@ -150,8 +153,38 @@ class NetDepth:
         return validate_depth(d, self.cfg.min_depth_m, self.cfg.max_depth_m)
 
 
+class NoDepth:
+    """Monocular: no depth for tracking (``depth`` returns None); points come from triangulation."""
+
+    name = "mono"
+
+    def __init__(self, cfg: DepthConfig):
+        self.cfg = cfg
+
+    def depth(self, frame: Frame) -> None:
+        return None
+
+
+def resolve_depth_source(source: str, has_depth: bool, has_stereo: bool, net_weights: str | None) -> str:
+    """The depth source ``auto`` stands for: given weights make it the network; else the dataset's depth
+    sensor, else its stereo pair, else ``mono`` (triangulation only). Other sources are returned as given."""
+    if source != "auto":
+        return source
+    if net_weights:
+        return "net"
+    if has_depth:
+        return "sensor"
+    if has_stereo:
+        return "stereo"
+    return "mono"
+
+
 def build_depth_source(cfg: DepthConfig, camera: Camera, predictor: DepthPredictor | None = None) -> DepthSource:
     """The depth source ``cfg.source``; ``net`` needs ``predictor`` (built by ``app`` from the weights)."""
+    if cfg.source == "auto":
+        raise DepthError("depth source 'auto' must be resolved against the dataset first (resolve_depth_source)")
+    if cfg.source == "mono":
+        return NoDepth(cfg)
     if cfg.source == "sensor":
         return SensorDepth(cfg)
     if cfg.source == "stereo":

@@ -1,8 +1,10 @@
 """The tracking frontend: ORB features with depth, a local map, 3D-2D tracking, keyframes.
 
-This is the RGB-D mode of ORB-SLAM2 (seed 004 feeds it predicted depth): every keypoint with a
-valid depth is a 3D point at once, so there is no monocular initialisation and pure rotation is
-harmless. Per frame: predict the pose with a constant-velocity model, match the frame's keypoints
+With depth (sensor, stereo or the network: the RGB-D mode of ORB-SLAM2, as seed 004 feeds it
+predicted depth) every keypoint with a valid depth is a 3D point at once, so a map starts on the
+first frame and pure rotation is harmless. Without depth (``depth_kind="none"``, monocular) the
+map starts from two views (``slam.initializer``: ORB-SLAM's H/F initialisation) and grows only by
+triangulation between keyframes (``slam.local_mapping``); frames before it are ``WAIT``. Per frame: predict the pose with a constant-velocity model, match the frame's keypoints
 to local map points by projection, estimate the pose with PnP + RANSAC, refine it on reprojection
 error, match again with the refined pose, refine once more, then decide on a keyframe. Keyframes
 add map points from unmatched keypoints and fuse the depth of matched ones.
@@ -24,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from slam.features import FeatureConfig, Features, OrbExtractor, extract_features, hamming, select_matches
+from slam.initializer import InitializerConfig, TwoViewInitializer
 from slam.geometry import T_to_rvec_tvec, inv_se3, project, rotation_angle_deg, rvec_tvec_to_T, transform
 from slam.local_mapping import DepthKind, LocalMapper, LocalMappingConfig
 from slam.map import Keyframe, MapPoints
@@ -82,6 +85,8 @@ class FrontendConfig(BaseModel):
     """After this many consecutive lost frames the frontend starts a new map at the predicted pose."""
     mapping: LocalMappingConfig = LocalMappingConfig()
     """Local mapping on each keyframe: triangulation, fusion, culling, local bundle adjustment."""
+    initializer: InitializerConfig = InitializerConfig()
+    """Two-view initialisation of a map without depth (monocular)."""
 
 
 @dataclass
@@ -103,6 +108,9 @@ class FrameResult:
     tracked: np.ndarray
     keyframe_id: int | None = None
     new_map: bool = False
+    init_reference: int | None = None
+    """Monocular initialisation on this frame: the frame index of the reference frame, which became
+    the keyframe ``keyframe_id - 1`` now (its listeners have not seen it yet)."""
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -146,6 +154,14 @@ class Frontend:
         self._frames_since_kf = 0
         self.depth_scale = 1.0
         """Factor on every incoming depth map: a Sim(3) back end sets it when it rescales the map."""
+        self.mono = depth_kind == "none"
+        self.initializer = TwoViewInitializer(cfg.initializer, self.K, cfg.features.scale_factor)
+        self._init_ref: tuple[int, float, np.ndarray, Features] | None = None
+        self._init_origin = np.eye(4)
+        self._initializing = self.mono
+        """Monocular: no map to track against yet (at the start, and after a loss), so try two-view initialisation."""
+        self.init_frame: int | None = None
+        """Monocular: the frame index on which the (first) map was initialised."""
 
     # ----------------------------------------------------------------- per frame
     def track(self, index: int, timestamp_s: float, rgb: np.ndarray, depth_m: np.ndarray | None) -> FrameResult:
@@ -160,6 +176,8 @@ class Frontend:
         feats = extract_features(self.extractor, rgb, depth_m, self.camera)
         timings["features"] = _ms(t0)
 
+        if self._initializing:
+            return self._mono_init(index, timestamp_s, rgb, feats, timings)
         if not self.keyframes:
             return self._start_map(index, timestamp_s, rgb, feats, np.eye(4), timings, new_map=False)
 
@@ -340,6 +358,11 @@ class Frontend:
 
     # ----------------------------------------------------------------- mapping
     def _start_map(self, index, timestamp_s, rgb, feats: Features, T_world_cam, timings, new_map: bool) -> FrameResult:
+        if self.mono:
+            # No depth: a new map needs two views; this frame becomes the reference.
+            log.warning("frame %d: starting a new monocular map after %d lost frames", index, self._lost_count)
+            self._initializing, self._init_ref, self._init_origin = True, None, T_world_cam.copy()
+            return self._mono_init(index, timestamp_s, rgb, feats, timings)
         n_valid = int(feats.has_depth.sum())
         if n_valid < self.cfg.min_init_points:
             log.warning("frame %d: only %d keypoints with valid depth, need %d to start a map", index, n_valid, self.cfg.min_init_points)
@@ -356,6 +379,61 @@ class Frontend:
         kf_id = self._insert_keyframe(index, timestamp_s, rgb, feats, T_world_cam, _Matches(np.zeros(0, np.int64), np.zeros(0, np.int64)))
         return FrameResult(index, timestamp_s, T_world_cam, "INIT", 0, 0, feats.uv, np.zeros(len(feats), bool),
                            keyframe_id=kf_id, new_map=new_map, timings_ms=timings)
+
+    @property
+    def init_reference_index(self) -> int | None:
+        """Monocular, before initialisation: the frame index of the current reference frame."""
+        return None if self._init_ref is None else self._init_ref[0]
+
+    def _mono_init(self, index, timestamp_s, rgb, feats: Features, timings) -> FrameResult:
+        """Two-view initialisation against the reference frame; on success two keyframes and the first points.
+
+        The reference is replaced by the current frame when it is too old or shares too few matches
+        (ORB-SLAM restarts its initialiser the same way). Frames before success are ``WAIT`` (or
+        ``LOST`` when an earlier map exists); the map's scale is arbitrary (median depth 1).
+        """
+        t0 = time.perf_counter()
+        waiting = "LOST" if self.keyframes else "WAIT"
+        ref = self._init_ref
+        res = None
+        if ref is not None and index - ref[0] <= self.cfg.initializer.max_reference_age:
+            res = self.initializer.try_initialize(ref[3], feats)
+        timings["initialize"] = _ms(t0)
+        T_guess = self._init_origin
+        if res is None:
+            if ref is None or self.initializer.too_few_matches or index - ref[0] > self.cfg.initializer.max_reference_age:
+                self._init_ref = (index, timestamp_s, rgb, feats)
+            elif self.initializer.last_reason:
+                log.debug("frame %d: not initialised against frame %d: %s", index, ref[0], self.initializer.last_reason)
+            return FrameResult(index, timestamp_s, T_guess, waiting, 0, 0, feats.uv, np.zeros(len(feats), bool), timings_ms=timings)
+        t0 = time.perf_counter()
+        r_index, r_ts, r_rgb, r_feats = ref
+        T_world_ref = self._init_origin
+        T_world_cur = T_world_ref @ inv_se3(res.T_cur_ref)
+        mp = self.map
+        uvr = np.rint(r_feats.uv_raw[res.kp_ref]).astype(int)
+        color = r_rgb[np.clip(uvr[:, 1], 0, r_rgb.shape[0] - 1), np.clip(uvr[:, 0], 0, r_rgb.shape[1] - 1)]
+        ids = mp.add(transform(T_world_ref, res.xyz_ref), r_feats.desc[res.kp_ref], np.zeros(len(res.kp_ref)), len(self.keyframes), color)
+        pid_ref = np.full(len(r_feats), -1, np.int64)
+        pid_ref[res.kp_ref] = ids
+        new_map = bool(self.keyframes)
+        self._add_keyframe(r_index, r_ts, r_rgb, r_feats, T_world_ref, pid_ref)
+        pid_cur = np.full(len(feats), -1, np.int64)
+        pid_cur[res.kp_cur] = ids
+        kf_id = self._add_keyframe(index, timestamp_s, rgb, feats, T_world_cur, pid_cur)
+        self._initializing, self._init_ref = False, None
+        self.init_frame = index if self.init_frame is None else self.init_frame
+        self._T_last = self.keyframes[kf_id].T_world_cam.copy()
+        self._velocity = np.eye(4)
+        self._velocity_known = False
+        self._lost_count = 0
+        timings["mapping"] = _ms(t0)
+        log.info("frame %d: monocular map initialised from frame %d (%s, R_H %.2f, %d points, parallax %.1f deg)",
+                 index, r_index, res.model, res.r_h, len(ids), res.parallax_deg)
+        tracked = np.zeros(len(feats), bool)
+        tracked[res.kp_cur] = True
+        return FrameResult(index, timestamp_s, self._T_last.copy(), "INIT", len(ids), len(ids), feats.uv, tracked,
+                           keyframe_id=kf_id, new_map=new_map, init_reference=r_index, timings_ms=timings)
 
     def _need_keyframe(self, T_world_cam: np.ndarray, n_tracked: int) -> bool:
         cfg = self.cfg
@@ -401,11 +479,15 @@ class Frontend:
             point_ids[new] = mp.add(transform(T_world_cam, feats.xyz_cam[new]), feats.desc[new],
                                     1.0 / (cfg.depth_sigma_per_m2 * z ** 2) ** 2, kf_id, color)
 
+        return self._add_keyframe(index, timestamp_s, rgb, feats, T_world_cam, point_ids)
+
+    def _add_keyframe(self, index, timestamp_s, rgb, feats: Features, T_world_cam, point_ids: np.ndarray) -> int:
+        """Append the keyframe, then local mapping: observations, triangulation, fusion, culling, local BA."""
+        kf_id = len(self.keyframes)
         kf = Keyframe(kf_id, index, timestamp_s, T_world_cam.copy(), feats, point_ids)
         self.keyframes.append(kf)
         self._ref_tracked = None
         self._frames_since_kf = 0
-        # Local mapping: observations, triangulation, fusion, culling, local BA (slam.local_mapping).
         moved = self.mapper.process(kf, rgb)
         if moved:
             if kf_id in moved:

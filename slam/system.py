@@ -41,11 +41,14 @@ class SlamSystem:
                  predictor: DepthPredictor | None = None):
         self.cfg, self.camera = cfg, camera
         self.depth_source = depth_source or build_depth_source(cfg.depth, camera, predictor)
-        self.frontend = Frontend(cfg.frontend, camera, depth_kind=cfg.depth.source)
+        kind = "none" if cfg.depth.source == "mono" else cfg.depth.source
+        self.frontend = Frontend(cfg.frontend, camera, depth_kind=kind)
         self._listeners: list[KeyframeListener] = []
+        self._waiting: dict[int, Frame] = {}
+        """Monocular: the reference frame of the initialisation, which becomes the first keyframe on success."""
 
     def add_keyframe_listener(self, fn: KeyframeListener) -> None:
-        """Call ``fn(keyframe, frame, depth_m)`` after each new keyframe."""
+        """Call ``fn(keyframe, frame, depth_m)`` after each new keyframe (depth_m None in monocular mode)."""
         self._listeners.append(fn)
 
     @property
@@ -53,19 +56,31 @@ class SlamSystem:
         return self.frontend.keyframes
 
     def process(self, frame: Frame) -> tuple[FrameResult, np.ndarray]:
-        """Depth + tracking for one frame. Returns the result and the validated depth_m (H, W) float32."""
+        """Depth + tracking for one frame. Returns the result and the validated depth_m (H, W) float32 (None: mono)."""
         t0 = time.perf_counter()
         depth = self.depth_source.depth(frame)
         t_depth = (time.perf_counter() - t0) * 1000.0
         result = self.frontend.track(frame.index, frame.timestamp_s, frame.rgb, depth)
         result.timings_ms = {"depth": t_depth, **result.timings_ms}
+        if result.state in ("WAIT", "LOST") and self.frontend.mono:
+            # Keep the initialisation's reference frame: it becomes the first keyframe on success.
+            self._waiting[frame.index] = frame
+            ref = self.frontend.init_reference_index
+            self._waiting = {i: f for i, f in self._waiting.items() if i == ref}
+        if result.init_reference is not None:
+            ref_frame = self._waiting.pop(result.init_reference)
+            self._notify(self.frontend.keyframes[result.keyframe_id - 1], ref_frame, None, result)
+            self._waiting.clear()
         if result.keyframe_id is not None:
             kf = self.frontend.keyframes[result.keyframe_id]
             # Listeners see depth in the map's current scale (a Sim(3) correction rescales it).
-            depth_kf = depth if self.frontend.depth_scale == 1.0 else depth * np.float32(self.frontend.depth_scale)
-            for fn in self._listeners:
-                t1 = time.perf_counter()
-                fn(kf, frame, depth_kf)
-                name = getattr(fn, "__qualname__", "listener").split(".")[0].lower()
-                result.timings_ms[name] = result.timings_ms.get(name, 0.0) + (time.perf_counter() - t1) * 1000.0
+            depth_kf = depth if depth is None or self.frontend.depth_scale == 1.0 else depth * np.float32(self.frontend.depth_scale)
+            self._notify(kf, frame, depth_kf, result)
         return result, depth
+
+    def _notify(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None, result: FrameResult) -> None:
+        for fn in self._listeners:
+            t1 = time.perf_counter()
+            fn(kf, frame, depth_m)
+            name = getattr(fn, "__qualname__", "listener").split(".")[0].lower()
+            result.timings_ms[name] = result.timings_ms.get(name, 0.0) + (time.perf_counter() - t1) * 1000.0
