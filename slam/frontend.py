@@ -420,7 +420,8 @@ class Frontend:
         self._add_keyframe(r_index, r_ts, r_rgb, r_feats, T_world_ref, pid_ref)
         pid_cur = np.full(len(feats), -1, np.int64)
         pid_cur[res.kp_cur] = ids
-        kf_id = self._add_keyframe(index, timestamp_s, rgb, feats, T_world_cur, pid_cur)
+        # Two keyframes and their points: BA with ORB-SLAM's 20 iterations of the initial global BA.
+        kf_id = self._add_keyframe(index, timestamp_s, rgb, feats, T_world_cur, pid_cur, ba_iterations=20)
         self._initializing, self._init_ref = False, None
         self.init_frame = index if self.init_frame is None else self.init_frame
         self._T_last = self.keyframes[kf_id].T_world_cam.copy()
@@ -481,14 +482,15 @@ class Frontend:
 
         return self._add_keyframe(index, timestamp_s, rgb, feats, T_world_cam, point_ids)
 
-    def _add_keyframe(self, index, timestamp_s, rgb, feats: Features, T_world_cam, point_ids: np.ndarray) -> int:
+    def _add_keyframe(self, index, timestamp_s, rgb, feats: Features, T_world_cam, point_ids: np.ndarray,
+                      ba_iterations: int | None = None) -> int:
         """Append the keyframe, then local mapping: observations, triangulation, fusion, culling, local BA."""
         kf_id = len(self.keyframes)
         kf = Keyframe(kf_id, index, timestamp_s, T_world_cam.copy(), feats, point_ids)
         self.keyframes.append(kf)
         self._ref_tracked = None
         self._frames_since_kf = 0
-        moved = self.mapper.process(kf, rgb)
+        moved = self.mapper.process(kf, rgb, ba_iterations)
         if moved:
             if kf_id in moved:
                 self._T_last = moved[kf_id].copy()

@@ -4,7 +4,8 @@ With no depth, the first map comes from the relative motion of two frames:
 
 1. ORB matches between the reference frame and the current one (a window around each reference
    keypoint, Hamming distance and ratio test, one match per keypoint);
-2. a homography H and a fundamental matrix F are estimated in parallel with RANSAC, and each is
+2. a homography H and a fundamental matrix F (from the calibrated five-point essential matrix,
+   F = K^-T E K^-1, where ORB-SLAM uses eight points) are estimated with RANSAC, and each is
    scored on all matches with the symmetric transfer error (ORB-SLAM Eq. 1:
    S_M = sum of rho(d2_cr) + rho(d2_rc), rho(d2) = Gamma - d2 when d2 < T_M, else 0, with
    T_H = Gamma = 5.99 and T_F = 3.84, errors in units of the keypoint sigma);
@@ -13,7 +14,9 @@ With no depth, the first map comes from the relative motion of two frames:
 4. motion hypotheses: the four (R, t) of the essential matrix, or the decompositions of H; each is
    tested by triangulating the inliers (positive depth in both views, reprojection error under
    2 sigma, parallax); the best must be clearly better than the second (0.7 of its count), and
-   have enough points and enough parallax, else the attempt fails and the next frame is tried;
+   have enough points and enough parallax; when the selected model fails, the other is tried on
+   the same pair (a homography's decompositions are often two-fold ambiguous), else the attempt
+   fails and the next frame is tried;
 5. the map's scale is arbitrary: the points are scaled so that their median depth is 1.
 
 No I/O; ``TwoViewInitializer.try_initialize`` is called by the frontend on each new frame.
@@ -127,38 +130,24 @@ class TwoViewInitializer:
             self.last_reason = "no homography or fundamental matrix"
             return None
         r_h = s_h / (s_h + s_f)
-        if r_h > cfg.homography_ratio:
-            model, inl = "H", in_h
-            hyps = _motions_from_h(H, self.K)
+        models = [("H", in_h, H), ("F", in_f, F)]
+        if r_h <= cfg.homography_ratio:
+            models.reverse()
+        # The selected model first (ORB-SLAM Eq. 2); when its motion fails the checks (a two-fold
+        # ambiguous homography decomposition, most often), the other model is tried on the same pair.
+        reasons = []
+        for model, inl, M in models:
+            if M is None:
+                continue
+            hyps = _motions_from_h(M, self.K) if model == "H" else _motions_from_f(M, self.K)
+            out = self._select_motion(model, hyps, np.nonzero(inl)[0], p1, p2, sigma2)
+            if isinstance(out, str):
+                reasons.append(out)
+                continue
+            valid, good, X, parallax, R, t, idx = out
+            break
         else:
-            model, inl = "F", in_f
-            hyps = _motions_from_f(F, self.K)
-        idx = np.nonzero(inl)[0]
-        best = None
-        counts = []
-        for R, t in hyps:
-            valid, good, X, par = self._check_rt(R, t, p1[idx], p2[idx], sigma2[idx])
-            counts.append(int(valid.sum()))
-            if best is None or valid.sum() > best[0].sum():
-                best = (valid, good, X, par, R, t)
-        counts.sort(reverse=True)
-        valid, good, X, par, R, t = best
-        n_valid = int(valid.sum())
-        need = max(cfg.min_triangulated, int(cfg.min_good_fraction * len(idx)))
-        if n_valid < need:
-            self.last_reason = f"{model}: best motion explains {n_valid} of {len(idx)} inliers (need {need})"
-            return None
-        if len(counts) > 1 and counts[1] > 0.7 * n_valid:
-            self.last_reason = f"{model}: ambiguous motion ({counts[0]} vs {counts[1]} points)"
-            return None
-        # The 50th largest parallax (ORB-SLAM sorts the cosines ascending and takes index 50).
-        par_sorted = np.sort(par[valid])[::-1]
-        parallax = float(par_sorted[min(50, len(par_sorted) - 1)])
-        if parallax < cfg.min_parallax_deg:
-            self.last_reason = f"{model}: parallax {parallax:.2f} deg (need {cfg.min_parallax_deg})"
-            return None
-        if good.sum() < cfg.min_triangulated:
-            self.last_reason = f"{model}: {int(good.sum())} points with parallax (need {cfg.min_triangulated})"
+            self.last_reason = "; ".join(reasons)
             return None
         Xg = X[good]
         scale = 1.0 / float(np.median(Xg[:, 2]))
@@ -167,6 +156,34 @@ class TwoViewInitializer:
         sel = idx[good]
         self.last_reason = ""
         return TwoViewResult(T, a[sel], b[sel], Xg * scale, model, float(r_h), parallax)
+
+    def _select_motion(self, model: str, hyps, idx: np.ndarray, p1, p2, sigma2):
+        """The hypothesis that explains most inliers ``idx``, if clearly best with enough points and parallax; else why not (str)."""
+        cfg = self.cfg
+        best, counts = None, []
+        for R, t in hyps:
+            valid, good, X, par = self._check_rt(R, t, p1[idx], p2[idx], sigma2[idx])
+            counts.append(int(valid.sum()))
+            if best is None or valid.sum() > best[0].sum():
+                best = (valid, good, X, par, R, t)
+        if best is None:
+            return f"{model}: no motion hypothesis"
+        counts.sort(reverse=True)
+        valid, good, X, par, R, t = best
+        n_valid = int(valid.sum())
+        need = max(cfg.min_triangulated, int(cfg.min_good_fraction * len(idx)))
+        if n_valid < need:
+            return f"{model}: best motion explains {n_valid} of {len(idx)} inliers (need {need})"
+        if len(counts) > 1 and counts[1] > 0.7 * n_valid:
+            return f"{model}: ambiguous motion ({counts[0]} vs {counts[1]} points)"
+        # The 50th largest parallax (ORB-SLAM sorts the cosines ascending and takes index 50).
+        par_sorted = np.sort(par[valid])[::-1]
+        parallax = float(par_sorted[min(50, len(par_sorted) - 1)])
+        if parallax < cfg.min_parallax_deg:
+            return f"{model}: parallax {parallax:.2f} deg (need {cfg.min_parallax_deg})"
+        if good.sum() < cfg.min_triangulated:
+            return f"{model}: {int(good.sum())} points with parallax (need {cfg.min_triangulated})"
+        return valid, good, X, parallax, R, t, idx
 
     def _check_rt(self, R: np.ndarray, t: np.ndarray, p1: np.ndarray, p2: np.ndarray, sigma2: np.ndarray):
         """Triangulate with P1 = K[I|0], P2 = K[R|t]: (valid (N,), good (N,), X (N, 3), parallax_deg (N,)) (ORB-SLAM CheckRT)."""

@@ -115,11 +115,13 @@ class LocalMapper:
         self.n_culled_keyframes = 0
 
     # ------------------------------------------------------------- the keyframe path
-    def process(self, kf: Keyframe, rgb: np.ndarray | None = None) -> dict[int, np.ndarray]:
+    def process(self, kf: Keyframe, rgb: np.ndarray | None = None, ba_iterations: int | None = None) -> dict[int, np.ndarray]:
         """Run the local-mapping steps for the newly inserted ``kf`` (rgb: (H, W, 3) uint8, colours new points).
 
         Returns keyframe id -> new T_world_cam (4, 4) of every keyframe whose pose changed (BA,
         and culled keyframes following their parents). ``last_stats`` has the step timings.
+        ``ba_iterations`` overrides the BA's iterations (the monocular initialisation's global BA:
+        ORB-SLAM runs 20 on its first two keyframes).
         """
         cfg, mp = self.cfg, self.map
         st: dict = {}
@@ -148,7 +150,7 @@ class LocalMapper:
         moved: dict[int, np.ndarray] = {}
         if cfg.ba.enabled and len(self.keyframes) > 1:
             t, c = time.perf_counter(), time.thread_time()
-            moved = self._local_ba(kf, st)
+            moved = self._local_ba(kf, st, ba_iterations)
             st["ba_ms"] = _ms(t)
             self.ba_ms.append(st["ba_ms"])
             self.ba_cpu_ms.append((time.thread_time() - c) * 1000.0)
@@ -362,7 +364,7 @@ class LocalMapper:
         return n
 
     # ------------------------------------------------------------- bundle adjustment
-    def _local_ba(self, kf: Keyframe, st: dict) -> dict[int, np.ndarray]:
+    def _local_ba(self, kf: Keyframe, st: dict, iterations: int | None = None) -> dict[int, np.ndarray]:
         cfg, mp = self.cfg, self.map
         window = [j for j in self.covis.local_window(kf.id, cfg.ba.window_keyframes, cfg.ba.min_covisibility)
                   if not self.keyframes[j].culled]
@@ -412,7 +414,8 @@ class LocalMapper:
         remap = np.cumsum(good_pt) - 1
         pb = BAProblem({o: self.keyframes[o].T_world_cam for o in members}, set(fixed), mp.xyz[pts[good_pt]],
                        kf_obs[keep], remap[pt_obs[keep]], uv[keep], sigma[keep], u_right[keep], sigma_d[keep])
-        res = bundle_adjust(pb, self.K, self.baseline_m, cfg.ba)
+        ba_cfg = cfg.ba if iterations is None else cfg.ba.model_copy(update={"iterations": iterations, "refine_iterations": iterations})
+        res = bundle_adjust(pb, self.K, self.baseline_m, ba_cfg)
         st.update({f"ba_{k}": v for k, v in res.stats.items()})
         if res.stats.get("failed"):
             log.warning("keyframe %d: local BA failed, map left unchanged", kf.id)

@@ -1,0 +1,108 @@
+"""Monocular mode: two-view initialisation, tracking without depth, and ``--depth auto`` choosing it."""
+
+import json
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from app.bench import _FinalTrajectory
+from app.config import load_config
+from app.pipeline import Pipeline
+from slam.datasets import build_dataset
+from slam.depth import resolve_depth_source
+from slam.features import FeatureConfig, OrbExtractor, extract_features
+from slam.geometry import inv_se3, rotation_angle_deg
+from slam.initializer import InitializerConfig, TwoViewInitializer
+from slam.metrics import evaluate
+from slam.system import SlamConfig, SlamSystem
+
+
+@pytest.fixture(scope="module")
+def room():
+    return build_dataset("synthetic", None, n_frames=150, width=320, height=240)
+
+
+def _angle_deg(a, b):
+    return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1, 1))))
+
+
+def _feats(ds, i):
+    return extract_features(OrbExtractor(FeatureConfig()), ds[i].rgb, None, ds.camera)
+
+
+def test_two_view_initialisation_recovers_the_motion(room):
+    """The raw two-view estimate (before BA) on frames 0 and 3 of the room (8 deg of rotation)."""
+    ini = TwoViewInitializer(InitializerConfig(), room.camera.K, 1.2)
+    res = ini.try_initialize(_feats(room, 0), _feats(room, 3))
+    assert res is not None, ini.last_reason
+    T_gt = inv_se3(room.gt_poses[3]) @ room.gt_poses[0]
+    assert rotation_angle_deg(res.T_cur_ref[:3, :3].T @ T_gt[:3, :3]) < 4.0
+    assert _angle_deg(res.T_cur_ref[:3, 3], T_gt[:3, 3]) < 8.0
+    # Points in front of the reference, scaled to median depth 1, one per matched keypoint pair.
+    assert len(res.kp_ref) == len(res.kp_cur) == len(res.xyz_ref) >= 60
+    assert np.all(res.xyz_ref[:, 2] > 0) and abs(np.median(res.xyz_ref[:, 2]) - 1.0) < 1e-9
+
+
+def test_initialisation_refuses_a_pair_without_parallax(room):
+    ini = TwoViewInitializer(InitializerConfig(), room.camera.K, 1.2)
+    f = _feats(room, 0)
+    assert ini.try_initialize(f, f) is None
+    assert ini.last_reason
+
+
+def test_mono_system_initialises_and_tracks_every_later_frame(room):
+    """60 frames of the room loop without depth: a map from two views, then every frame tracked."""
+    system = SlamSystem(SlamConfig.model_validate({"depth": {"source": "mono"}}), room.camera)
+    seen = []
+    system.add_keyframe_listener(lambda kf, frame, depth: seen.append((kf.id, frame.index, depth)))
+    fe = system.frontend
+    traj, states, idx = _FinalTrajectory(fe), [], []
+    for i in range(60):
+        r, depth = system.process(room[i])
+        assert depth is None
+        states.append(r.state)
+        if fe.keyframes:
+            traj.add(r)
+            idx.append(i)
+    init = fe.init_frame
+    assert init is not None and init <= 5
+    assert states[:init] == ["WAIT"] * init and states[init] == "INIT"
+    assert Counter(states[init + 1:]) == Counter({"OK": 60 - init - 1})
+    # The reference frame became keyframe 0 and its listeners saw it, before keyframe 1.
+    assert [s[0] for s in seen[:2]] == [0, 1] and seen[0][1] < init == seen[1][1]
+    assert len(seen) == len(fe.keyframes)
+    assert fe.map.n_alive > 500
+    # After the initial BA the second keyframe's motion is accurate (up to scale).
+    k0, k1 = fe.keyframes[0], fe.keyframes[1]
+    T = inv_se3(k1.T_world_cam) @ k0.T_world_cam
+    T_gt = inv_se3(room.gt_poses[k1.frame_index]) @ room.gt_poses[k0.frame_index]
+    assert rotation_angle_deg(T[:3, :3].T @ T_gt[:3, :3]) < 1.0 and _angle_deg(T[:3, 3], T_gt[:3, 3]) < 3.0
+    P = traj.poses()
+    keep = np.array([states[i] != "WAIT" for i in idx])
+    ii = np.array(idx)[keep]
+    m = evaluate(room.timestamps_s[ii], P[keep], room.timestamps_s[ii], room.gt_poses[ii])
+    assert m["ate_sim3"]["rmse"] < 0.05
+
+
+def test_auto_depth_resolution():
+    assert resolve_depth_source("auto", True, True, None) == "sensor"
+    assert resolve_depth_source("auto", False, True, None) == "stereo"
+    assert resolve_depth_source("auto", False, False, None) == "mono"
+    assert resolve_depth_source("auto", True, False, "w.pt") == "net"
+    assert resolve_depth_source("stereo", True, True, None) == "stereo"
+
+
+def test_auto_runs_mono_on_a_dataset_without_depth(tmp_path):
+    """A run whose dataset has no depth and no stereo picks mono; metrics.json says so, WAIT frames are not evaluated."""
+    ds = build_dataset("synthetic", None, n_frames=150, width=320, height=240)
+    ds.has_depth = False
+    cfg = load_config(None, {"dataset": {"loader": "synthetic", "n_frames": 30}, "detector": {"name": "none"},
+                             "output": {"out_dir": str(tmp_path)}})
+    assert cfg.slam.depth.source == "auto"
+    s = Pipeline(cfg, dataset=ds).run(progress=False)
+    m = json.loads((s.run_dir / "metrics.json").read_text())
+    assert m["status"] == "finished" and m["depth_source"] == "mono"
+    assert m["init_frame"] is not None and m["frames_before_init"] == m["init_frame"]
+    assert m["trajectory"]["n_matched"] == 30 - m["frames_before_init"]
+    assert m["trajectory"]["ate_sim3"]["rmse"] < 0.05
