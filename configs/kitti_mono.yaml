@@ -1,11 +1,13 @@
-# KITTI odometry, left camera only, depth from a trained network (semslam train depth): the
-# monocular setting of seed 004. The network's scale drifts, so the pose graph is Sim(3).
-#   semslam run kitti PATH -s 07 --config configs/kitti_mono.yaml --depth-weights W.pt
+# KITTI odometry, left camera only: with --depth-weights, depth from a trained network (semslam
+# train depth; the monocular setting of seed 004), else plain monocular SLAM (two-view
+# initialisation, triangulation; scale arbitrary). Either way the scale drifts: Sim(3) pose graph.
+#   semslam run kitti PATH -s 07 --config configs/kitti_mono.yaml                     # mono
+#   semslam run kitti PATH -s 07 --config configs/kitti_mono.yaml --depth-weights W.pt  # learned depth
 dataset:
   loader: kitti
 slam:
   depth:
-    source: net
+    source: auto  # net with --depth-weights, else mono (this preset never uses the stereo pair)
     max_depth_m: 40.0
 loops:
   graph_mode: sim3
