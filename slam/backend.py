@@ -60,6 +60,7 @@ class Backend:
         self.graph = PoseGraph(cfg.pose_graph)
         self.mode = cfg.pose_graph.mode
         self.loop_closer = LoopCloser(cfg.loop_closing, frontend.camera, encoder, self.mode, on_record)
+        self.loop_closer.map_points = frontend.map
         self.n_corrections = 0
         # S_world_kf as the frontend holds each keyframe: its pose and the scale applied to its points.
         self._held: dict[int, np.ndarray] = {}

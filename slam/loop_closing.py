@@ -224,6 +224,10 @@ class LoopCloser:
         self._last_loop_kf = -10 ** 9
         self._clouds: dict[int, np.ndarray] = {}
         self._point_sets: dict[int, np.ndarray] = {}
+        self.map_points = None
+        """The frontend's ``MapPoints``: keypoints without a measured depth take their map point's
+        position for verification (monocular keyframes have no depth at all; ORB-SLAM's monocular
+        loop closing computes its Sim(3) on map points the same way). None: measured depth only."""
 
     # ------------------------------------------------------------- per keyframe
     def process(self, kf: Keyframe, rgb: np.ndarray, keyframes: list[Keyframe],
@@ -311,8 +315,9 @@ class LoopCloser:
     def verify(self, query: Keyframe, match: Keyframe) -> Verification:
         """Geometric verification of a loop between two keyframes (module docstring, step 4).
 
-        Uses the keyframes' features: uv (N, 2) pixels, desc (N, 32), depth_m (N,), xyz_cam (N, 3)
-        metres in each keyframe's own coordinates, octave (N,). On success ``S_query_match``
+        Uses the keyframes' features: uv (N, 2) pixels, desc (N, 32), octave (N,), and their 3D
+        keypoints in metres in each keyframe's own coordinates (``_keyframe_xyz``: measured depth,
+        else the map point). On success ``S_query_match``
         maps match-keyframe coordinates into the query's (scale 1 in se3 mode).
         """
         t0 = time.perf_counter()
@@ -324,10 +329,11 @@ class LoopCloser:
             v.time_ms = (time.perf_counter() - t0) * 1000.0
             return v
 
+        xq, xm = self._keyframe_xyz(query), self._keyframe_xyz(match)
         iq, im = match_descriptors(fq.desc, fm.desc, cfg.match_ratio, cfg.max_hamming, cfg.matcher)
-        usable = fm.depth_m[im] > 0
+        usable = np.all(np.isfinite(xm[im]), axis=1)
         if self.mode == "sim3":
-            usable &= fq.depth_m[iq] > 0
+            usable &= np.all(np.isfinite(xq[iq]), axis=1)
         iq, im = iq[usable], im[usable]
         n_matches = len(iq)
         if n_matches < cfg.min_matches:
@@ -336,10 +342,10 @@ class LoopCloser:
         # Hypothesis: PnP (metric depth) or 3D-3D Sim(3) (drifting depth scale).
         thr = cfg.ransac_reproj_px * scale ** fq.octave[iq]
         if self.mode == "se3":
-            res = pnp_ransac(fm.xyz_cam[im], fq.uv[iq], K, cfg.ransac_reproj_px, cfg.ransac_iterations)
+            res = pnp_ransac(xm[im], fq.uv[iq], K, cfg.ransac_reproj_px, cfg.ransac_iterations)
         else:
             thr2 = np.maximum(thr, cfg.ransac_reproj_px * scale ** fm.octave[im])
-            res = sim3_ransac(fm.xyz_cam[im], fq.xyz_cam[iq], fq.uv[iq], fm.uv[im], K, thr2,
+            res = sim3_ransac(xm[im], xq[iq], fq.uv[iq], fm.uv[im], K, thr2,
                               cfg.ransac_iterations, True, self._rng)
         if res is None:
             return done(Verification(False, "ransac_failed", "no pose hypothesis", n_matches))
@@ -349,13 +355,13 @@ class LoopCloser:
             return done(Verification(False, "few_ransac_inliers", f"{n_ransac} < {cfg.min_ransac_inliers}", n_matches, n_ransac))
 
         # Guided matching with the hypothesis, then refinement on all of its matches.
-        gq, gm = guided_matches(S, fm.xyz_cam, fm.desc, fq.uv, fq.desc, K, cam.width, cam.height,
+        gq, gm = guided_matches(S, xm, fm.desc, fq.uv, fq.desc, K, cam.width, cam.height,
                                 cfg.guided_radius_px, cfg.max_hamming, cfg.match_ratio)
         if len(gq) < 6:
             return done(Verification(False, "few_guided_matches", f"{len(gq)} < 6", n_matches, n_ransac))
-        S, inl = refine_similarity(S, fm.xyz_cam[gm], fq.uv[gq], K, scale ** fq.octave[gq])
+        S, inl = refine_similarity(S, xm[gm], fq.uv[gq], K, scale ** fq.octave[gq])
         n_inl = int(inl.sum())
-        err = reprojection_errors(S, fm.xyz_cam[gm][inl], fq.uv[gq][inl], K)
+        err = reprojection_errors(S, xm[gm][inl], fq.uv[gq][inl], K)
         rmse = float(np.sqrt(np.mean(err ** 2))) if n_inl else float("inf")
         s = float(np.cbrt(np.linalg.det(S[:3, :3])))
         v = Verification(False, "", "", n_matches, n_ransac, n_inl, rmse, s, S)
@@ -366,7 +372,8 @@ class LoopCloser:
             v.reason, v.detail = "reprojection_error", f"RMSE {rmse:.2f} > {cfg.max_reproj_rmse_px} px"
             return done(v)
 
-        if cfg.icp_refine:
+        if cfg.icp_refine and self._clouds:
+            # (Without any depth cloud, monocular, there is nothing to refine against.)
             cq, cm = self._clouds.get(query.id), self._clouds.get(match.id)
             if cq is None or cm is None or len(cq) < 10 or len(cm) < 10:
                 v.reason, v.detail = "icp_no_clouds", "a keyframe has no depth cloud"
@@ -390,6 +397,20 @@ class LoopCloser:
         return done(v)
 
     # ------------------------------------------------------------- internals
+    def _keyframe_xyz(self, kf: Keyframe) -> np.ndarray:
+        """(N, 3) float64 keypoints in the keyframe's camera frame: measured depth, else the map point's position; NaN rows: neither."""
+        xyz = kf.features.xyz_cam.copy()
+        mp = self.map_points
+        if mp is None:
+            return xyz
+        miss = ~np.all(np.isfinite(xyz), axis=1) & (kf.point_ids >= 0)
+        k = np.nonzero(miss)[0]
+        k = k[mp.alive[kf.point_ids[k]]]
+        if len(k):
+            T = np.linalg.inv(kf.T_world_cam)
+            xyz[k] = mp.xyz[kf.point_ids[k]] @ T[:3, :3].T + T[:3, 3]
+        return xyz
+
     def _verify_row(self, query: Keyframe, match: Keyframe, row: dict) -> LoopCandidate | None:
         v = self.verify(query, match)
         row.update(n_matches=v.n_matches, n_ransac_inliers=v.n_ransac_inliers, n_inliers=v.n_inliers,

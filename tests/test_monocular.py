@@ -93,16 +93,21 @@ def test_auto_depth_resolution():
     assert resolve_depth_source("stereo", True, True, None) == "stereo"
 
 
-def test_auto_runs_mono_on_a_dataset_without_depth(tmp_path):
-    """A run whose dataset has no depth and no stereo picks mono; metrics.json says so, WAIT frames are not evaluated."""
+def test_auto_runs_mono_on_a_dataset_without_depth_and_closes_the_loop(tmp_path):
+    """The room loop (150 frames) without depth: auto picks mono, metrics.json says so, WAIT frames
+    are not evaluated, and the loop closes in the Sim(3) graph on map points (no depth anywhere)."""
     ds = build_dataset("synthetic", None, n_frames=150, width=320, height=240)
     ds.has_depth = False
-    cfg = load_config(None, {"dataset": {"loader": "synthetic", "n_frames": 30}, "detector": {"name": "none"},
-                             "output": {"out_dir": str(tmp_path)}})
+    cfg = load_config(None, {"dataset": {"loader": "synthetic"}, "detector": {"name": "none"},
+                             "output": {"out_dir": str(tmp_path), "plots": False}})
     assert cfg.slam.depth.source == "auto"
-    s = Pipeline(cfg, dataset=ds).run(progress=False)
+    p = Pipeline(cfg, dataset=ds)
+    assert p.backend.mode == "sim3"
+    s = p.run(progress=False)
     m = json.loads((s.run_dir / "metrics.json").read_text())
     assert m["status"] == "finished" and m["depth_source"] == "mono"
-    assert m["init_frame"] is not None and m["frames_before_init"] == m["init_frame"]
-    assert m["trajectory"]["n_matched"] == 30 - m["frames_before_init"]
-    assert m["trajectory"]["ate_sim3"]["rmse"] < 0.05
+    assert m["init_frame"] is not None and m["frames_before_init"] == m["init_frame"] <= 5
+    assert m["lost_frames"] == 0 and m["trajectory"]["n_matched"] == 150 - m["frames_before_init"]
+    assert m["loops"]["loops_accepted"] >= 1
+    after, before = m["trajectory"]["ate_sim3"]["rmse"], m["trajectory_before_loops"]["ate_sim3"]["rmse"]
+    assert after < 0.04 and after < 0.6 * before
