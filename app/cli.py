@@ -77,6 +77,11 @@ def _print_summary(summary) -> None:
     t.add_row("lost frames", str(summary.n_lost))
     t.add_row("keyframes", str(summary.n_keyframes))
     t.add_row("map points", str(summary.n_map_points))
+    mp = (summary.metrics or {}).get("map")
+    if mp and mp.get("loaded"):
+        ld = mp["loaded"]
+        t.add_row("loaded map", f"{ld['path']} ({ld['keyframes']} keyframes, {ld['map_points']} points, read in {ld['read_ms']:.0f} ms)"
+                  + ("; localisation only" if mp["localize_only"] else ""))
     sem = (summary.metrics or {}).get("semantic")
     if sem:
         t.add_row("objects", f"{sem['objects']} ({sem['detector']}, {sem['detections']} detections on {sem['keyframes']} keyframes)")
@@ -154,8 +159,10 @@ def run(
     viz: bool = typer.Option(False, "--viz/--no-viz", help=VIZ_HELP),
     rrd: Optional[Path] = typer.Option(None, "--rrd", help=RRD_HELP),
     serve: bool = typer.Option(False, "--serve", help=SERVE_HELP),
+    map_: Optional[Path] = typer.Option(None, "--map", help="Start from this saved map (map.npz or its results folder) and keep mapping it."),
+    localize: bool = typer.Option(False, "--localize", help="With --map: localisation only (no new keyframes or points)."),
 ) -> None:
-    """Run SLAM on a dataset and write a results folder."""
+    """Run SLAM on a dataset and write a results folder (with its map.npz)."""
     from app.config import load_config
     from app.pipeline import Pipeline
 
@@ -176,6 +183,8 @@ def run(
             over["slam"]["depth"]["weights"] = str(depth_weights)
     if out_dir is not None:
         over["output"] = {"out_dir": str(out_dir)}
+    if map_ is not None or localize:
+        over["map"] = {"load": None if map_ is None else str(map_), "localize": localize}
     cfg = load_config(config, over)
     _run_with_viewer(cfg, progress, viz, rrd, serve)
 
@@ -345,6 +354,40 @@ def dump_config_cmd(config: Optional[Path] = typer.Option(None, "--config", "-c"
     from app.config import dump_config, load_config
 
     typer.echo(dump_config(load_config(config)), nl=False)
+
+
+maps_app = typer.Typer(help="Saved maps (the map.npz of a results folder).", no_args_is_help=True)
+app.add_typer(maps_app, name="maps")
+
+
+@maps_app.command("info")
+def maps_info_cmd(map_: Path = typer.Argument(..., metavar="MAP", help="A map.npz, or the results folder holding it."),
+                  as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON.")) -> None:
+    """Version, sizes, keyframes, points, loops, place database and objects of a saved map."""
+    import json
+
+    from maps.map_file import map_info, read_map
+
+    info = map_info(read_map(map_))
+    if as_json:
+        typer.echo(json.dumps(info, indent=1))
+        return
+    c = info["counts"]
+    lines = [
+        f"map        {info['path']}",
+        f"format     {info['format']} schema {info['schema_version']} (semslam {info['semslam_version']}, {info['created']})",
+        f"size       {info['file_bytes'] / 1e6:.2f} MB, {info['bytes_per_keyframe'] / 1e3:.1f} kB per keyframe; read in {info['load_ms']:.0f} ms",
+        "parts      " + ", ".join(f"{k} {v / 1e6:.2f} MB" for k, v in sorted(info["bytes_by_part"].items(), key=lambda kv: -kv[1])),
+        f"camera     fx {info['camera']['K'][0][0]:.1f} {info['camera']['width']}x{info['camera']['height']}, depth {info['depth_source']}, graph {info['graph_mode']}",
+        f"keyframes  {c['keyframes']} ({c['keyframes_culled']} culled), {c['keypoints']} keypoints",
+        f"points     {c['map_points_alive']} alive of {c['map_points']}, {c['observations']} observations, {c['covisibility_edges']} covisibility edges",
+        f"graph      {c['pose_graph_edges']} factors, {c['loop_factors_active']} active loop factors ({c['loop_factors']} added)",
+        f"places     {c['place_vectors']} vectors" + (f" ({info['place_db']['encoder']}, {info['place_db']['storage']})" if info["place_db"] else ""),
+        f"maps       " + ", ".join(f"id {m['id']}: {m['keyframes']} keyframes" for m in info["maps"] or []),
+        f"objects    {c['objects']}" + (" (" + ", ".join(f"{k} {v}" for k, v in sorted(info["objects_by_class"].items())) + ")" if info["objects_by_class"] else ""),
+        f"sessions   {len(info['sessions'])}" + "".join(f"\n  {x['mode']} frames {x['frames'][0]}-{x['frames'][1]} -> {x['results']}" for x in info["sessions"]),
+    ]
+    typer.echo("\n".join(lines))
 
 
 bench_app = typer.Typer(help="Benchmarks that print figures.", no_args_is_help=True)

@@ -54,6 +54,21 @@ class OutputConfig(BaseModel):
     """At the end, write ``trajectory.png`` and ``errors.png`` (``app.plots``) when there is ground truth."""
 
 
+class MapConfig(BaseModel):
+    """The saved map (``maps.map_file``): where a run starts from, and whether it keeps mapping."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    load: str | None = None
+    """A saved map (``map.npz``, or the results folder holding it) to start from (``--map``): the
+    first frame relocalises into it and the run keeps mapping it (a second session)."""
+    localize: bool = False
+    """Localisation only (``--localize``, needs ``load``): track against the loaded map, add no
+    keyframes or points; lost frames relocalise by place recognition + PnP RANSAC."""
+    save: bool = True
+    """Write ``map.npz`` into the results folder (with the map points, and at the end)."""
+
+
 class LoopsConfig(BaseModel):
     """Which place encoder proposes loops, and the graph type."""
 
@@ -98,6 +113,8 @@ class RunConfig(BaseModel):
     sharing cores with other work, makes torch much slower)."""
     backend: BackendConfig = BackendConfig()
     """Pose graph and loop verification."""
+    map: MapConfig = MapConfig()
+    """Saving the map, starting from a saved one, localisation-only mode."""
     min_tracked_fraction: float = Field(0.5, ge=0, le=1)
     """A run that tracks fewer than this fraction of its frames (frames before initialisation and
     lost frames count against it) ends with status "failed" and a non-zero exit; one that never

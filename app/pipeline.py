@@ -27,6 +27,8 @@ from slam.datasets import Dataset, build_dataset
 from slam.errors import ConfigError, DepthError, OutputError, SemslamError
 from slam.files import describe_os_error
 from slam.metrics import evaluate
+from slam.place_memory import PlaceMemory
+from slam.relocalization import Relocalizer
 from slam.system import SlamSystem
 
 log = logging.getLogger(__name__)
@@ -187,13 +189,67 @@ class Pipeline:
             mode = "sim3" if cfg.slam.depth.source == "net" else "se3"
         bcfg = cfg.backend.model_copy(update={"pose_graph": cfg.backend.pose_graph.model_copy(update={"mode": mode})})
         self._writer: ResultsWriter | None = None
-        self.backend = Backend(bcfg, self.system.frontend, build_place_encoder(cfg), on_record=self._on_loop)
+        encoder = build_place_encoder(cfg)
+        places = None if encoder is None else PlaceMemory(encoder)
+        self.backend = Backend(bcfg, self.system.frontend, places, on_record=self._on_loop)
         self.system.add_keyframe_listener(self.backend.on_keyframe)
+        fe = self.system.frontend
+        fe.relocalizer = Relocalizer(cfg.slam.relocalization, self.dataset.camera, fe.keyframes, fe.map, places)
+        self.loaded_map = self._load_map()
+        self.map_stats: dict = {"save_ms": [], "bytes": None}
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(cfg.torch_threads)
         self.viewer = viewer or NullViewer()
         self.trajectory: list[tuple[int, float, np.ndarray]] = []
         """Per frame: (index, timestamp_s, T_world_cam as tracked); corrected poses come from the back end."""
+
+    def _load_map(self):
+        """Start from the saved map of ``--map`` (``maps.map_file``); None without one."""
+        mc = self.cfg.map
+        if mc.localize and not mc.load:
+            raise ConfigError("--localize needs --map MAP: localisation tracks against a saved map")
+        if not mc.load:
+            return None
+        from maps.map_file import read_map, restore_map
+
+        saved = read_map(mc.load)
+        restore_map(saved, self.system, self.backend, self.semantic)
+        self.system.frontend.localize_only = mc.localize
+        return saved
+
+    def _save_map(self, writer: ResultsWriter) -> None:
+        """Write ``map.npz`` (atomically) into the results folder."""
+        if not self.cfg.map.save or not self.system.keyframes:
+            return
+        from maps.map_file import MAP_FILE, map_contents, save_map
+
+        t0 = time.thread_time()
+        d = self.cfg.dataset
+        sessions = list(self.loaded_map.manifest.get("sessions", [])) if self.loaded_map is not None else []
+        sessions.append({"results": str(writer.dir), "frames": [self.indices.start, self.indices.stop - 1],
+                         "mode": "localize" if self.cfg.map.localize else "mapping",
+                         "loaded": None if self.loaded_map is None else str(self.loaded_map.path)})
+        manifest, arrays = map_contents(self.system, self.backend, self.semantic,
+                                        {"loader": d.loader, "path": d.path, "sequence": d.sequence}, sessions=sessions)
+        path = save_map(writer.dir / MAP_FILE, manifest, arrays)
+        self.map_stats["save_ms"].append((time.thread_time() - t0) * 1000.0)
+        self.map_stats["bytes"] = path.stat().st_size
+
+    def map_summary(self) -> dict:
+        """The ``map`` section of ``metrics.json``: what was loaded, relocalisations, the saved file."""
+        fe = self.system.frontend
+        out = {"loaded": None, "localize_only": fe.localize_only,
+               "relocalization_calls": fe.relocalizer.n_calls if fe.relocalizer is not None else 0}
+        if self.loaded_map is not None:
+            c = self.loaded_map.manifest["counts"]
+            out["loaded"] = {"path": str(self.loaded_map.path), "keyframes": c["keyframes"],
+                             "map_points": c["map_points_alive"], "read_ms": self.loaded_map.load_ms}
+        n_kf = len(self.system.keyframes)
+        save = self.map_stats["save_ms"]
+        out.update({"saved_bytes": self.map_stats["bytes"], "keyframes": n_kf,
+                    "bytes_per_keyframe": None if not self.map_stats["bytes"] else self.map_stats["bytes"] / max(n_kf, 1),
+                    "save_cpu_ms_last": save[-1] if save else None})
+        return out
 
     def _on_loop(self, row: dict) -> None:
         if self._writer is not None:
@@ -312,6 +368,7 @@ class Pipeline:
         writer.map_points(self.system.frontend.map)
         if self.semantic is not None:
             self.semantic.write(writer.dir)
+        self._save_map(writer)
 
     def _live_metrics(self, summary: RunSummary) -> dict:
         """The counts so far, as ``metrics.json`` holds them while the run goes."""
@@ -406,6 +463,8 @@ class Pipeline:
         if self.semantic is not None:
             self.semantic.write(writer.dir)
             metrics["semantic"] = self.semantic.summary()
+        self._save_map(writer)
+        metrics["map"] = self.map_summary()
 
 
 def _load_weights(load, path, what: str):

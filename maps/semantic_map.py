@@ -346,6 +346,44 @@ class SemanticMap:
             "fusion_ms_per_kf": float(np.mean(t["fusion"])) if t["fusion"] else 0.0,
         }
 
+    # ----------------------------------------------------------------- saving and loading
+    def state(self) -> tuple[dict[str, np.ndarray], dict]:
+        """The fused evidence and the detection records behind the objects, for a saved map
+        (``maps.map_file``): arrays evidence (M, C + 1) float32 nats, n_seen / n_in_box / n_gated
+        (M,) int32, obs_point / obs_det (O,) int64 (point inside detection), det_kf / det_label
+        (D,) int64, det_score (D,) float32, det_cut (D, 2) bool; and JSON: label_names, the
+        detections per keyframe."""
+        obs_p, obs_d = self._obs_arrays()
+        arrays = {"evidence": self._evidence, "n_seen": self.n_seen, "n_in_box": self.n_in_box, "n_gated": self.n_gated,
+                  "obs_point": obs_p, "obs_det": obs_d, "det_kf": np.asarray(self._det_kf, np.int64),
+                  "det_label": np.asarray(self._det_label, np.int64), "det_score": np.asarray(self._det_score, np.float32),
+                  "det_cut": np.asarray(self._det_cut, bool).reshape(-1, 2)}
+        meta = {"label_names": self.label_names, "detector": self.source,
+                "detections": {str(k): v.to_json() for k, v in self.detections_by_kf.items()}}
+        return arrays, meta
+
+    def load_state(self, arrays: dict[str, np.ndarray], meta: dict) -> None:
+        """Take over a saved ``state``; new keyframes keep fusing into it. The label spaces must agree."""
+        if list(meta["label_names"]) != self.label_names:
+            raise ValueError(f"the map's labels ({', '.join(meta['label_names'][1:6])}, ...) are not this run's "
+                             f"({', '.join(self.label_names[1:6])}, ...)")
+        self._evidence = np.asarray(arrays["evidence"], np.float32).reshape(-1, len(self.label_names))
+        for name in ("n_seen", "n_in_box", "n_gated"):
+            setattr(self, name, np.asarray(arrays[name], np.int32))
+        self._obs_point, self._obs_det = [np.asarray(arrays["obs_point"], np.int64)], [np.asarray(arrays["obs_det"], np.int64)]
+        self._det_kf = arrays["det_kf"].tolist()
+        self._det_label = arrays["det_label"].tolist()
+        self._det_score = arrays["det_score"].tolist()
+        self._det_cut = [tuple(c) for c in arrays["det_cut"].tolist()]
+        names = self.label_names[1:]
+        index = {n: i for i, n in enumerate(names)}
+        for k, dets in meta["detections"].items():
+            self.detections_by_kf[int(k)] = Detections(
+                np.array([d["box_xyxy"] for d in dets], np.float32).reshape(-1, 4),
+                np.array([index[d["class"]] for d in dets], np.int64), np.array([d["score"] for d in dets], np.float32),
+                names, source=meta.get("detector", ""))
+        self._dirty = True
+
     # ----------------------------------------------------------------- output
     def write(self, result_dir: str | Path) -> None:
         """Write ``semantic_points.npz``, ``objects.json``, ``detections.json``, ``camera.json`` and,

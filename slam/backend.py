@@ -84,7 +84,11 @@ class Backend:
         if self._last_kf is None:
             self.graph.add_keyframe(kf.id, T)
         else:
-            prev = self._last_kf
+            # After a global relocalisation the measured relative pose is the one to the keyframe
+            # relocalised into (a loaded map's), not to the last keyframe before the gap.
+            prev, self.frontend.relocalized_into = self.frontend.relocalized_into, None
+            if prev not in self._held:
+                prev = self._last_kf
             self.graph.add_keyframe(kf.id, T, T_prev_kf=inv_sim(self._held[prev]) @ T, prev_id=prev)
         self._held[kf.id] = T.copy()
         self._last_kf = kf.id
@@ -164,6 +168,28 @@ class Backend:
             "corrections": self.n_corrections,
             "last_solve_ms": None if res is None else res.time_ms,
         }
+
+    # ------------------------------------------------------------- saving and loading
+    def state(self) -> dict:
+        """What a saved map needs (``maps.map_file``): the pose graph's ``state()``, and per keyframe in
+        the graph ids (K,) int64, held (K, 4, 4) S_world_kf as the frontend holds it, tracked (K, 4, 4)
+        T_world_kf as first tracked; last_kf."""
+        ids = sorted(self._held)
+        return {"graph": self.graph.state(), "ids": np.asarray(ids, np.int64),
+                "held": np.array([self._held[k] for k in ids]).reshape(-1, 4, 4),
+                "tracked": np.array([self._tracked.get(k, self._held[k]) for k in ids]).reshape(-1, 4, 4),
+                "last_kf": -1 if self._last_kf is None else int(self._last_kf)}
+
+    def load_state(self, state: dict) -> None:
+        """Continue from a saved ``state`` whose keyframes the frontend already holds: the graph with
+        its loop factors, the held poses, and loop closing's view of the keyframes' points."""
+        self.graph = PoseGraph.from_state(state["graph"], self.graph.cfg)
+        ids = state["ids"].tolist()
+        self._held = {k: S.copy() for k, S in zip(ids, state["held"])}
+        self._tracked = {k: T.copy() for k, T in zip(ids, state["tracked"])}
+        self._last_kf = None if int(state["last_kf"]) < 0 else int(state["last_kf"])
+        for kf in self.frontend.keyframes:
+            self.loop_closer.remember(kf)
 
     # ------------------------------------------------------------- internals
     def _apply_correction(self) -> None:

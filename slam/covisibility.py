@@ -42,6 +42,21 @@ class CovisibilityGraph:
         for j, c in new.items():
             self._w.setdefault(j, {})[kf.id] = c
 
+    def edges(self) -> np.ndarray:
+        """Every edge once: (E, 3) int64 rows (i, j, weight) with i < j; keyframes without edges are listed as (i, i, 0)."""
+        rows = [(i, j, c) for i, nb in self._w.items() for j, c in nb.items() if i < j]
+        rows += [(i, i, 0) for i, nb in self._w.items() if not nb]
+        return np.array(sorted(rows), np.int64).reshape(-1, 3)
+
+    def set_edges(self, edges: np.ndarray) -> None:
+        """Replace the graph by ``edges`` (E, 3) as ``edges()`` gives them (a loaded map)."""
+        self._w = {}
+        for i, j, c in np.asarray(edges, np.int64).tolist():
+            self._w.setdefault(i, {})
+            if i != j:
+                self._w[i][j] = c
+                self._w.setdefault(j, {})[i] = c
+
     def remove(self, kf_id: int) -> None:
         """Drop a keyframe and its edges (keyframe culling)."""
         for j in self._w.pop(kf_id, {}):

@@ -46,3 +46,7 @@ class OutputError(SemslamError):
 
 class WeightsError(SemslamError):
     """Pretrained weights are unknown, missing offline, fail their checksum, or cannot be downloaded."""
+
+
+class MapError(SemslamError):
+    """A saved map cannot be read (truncated, not a semslam map, a newer schema) or does not fit the run."""

@@ -146,6 +146,16 @@ class Frontend:
         self._frames_since_kf = 0
         self.depth_scale = 1.0
         """Factor on every incoming depth map: a Sim(3) back end sets it when it rescales the map."""
+        self.relocalizer = None
+        """``slam.relocalization.Relocalizer`` (set by the run loop): lost frames and the first frame
+        on a loaded map are relocalised against every keyframe, not only the local map."""
+        self.localize_only = False
+        """Localisation mode: track against the map, never add keyframes, points or new maps."""
+        self.ref_kf_id: int | None = None
+        """The keyframe whose covisibility window is the local map (the newest keyframe, or the one
+        relocalised into; in localisation mode the keyframe sharing most of the frame's points)."""
+        self.relocalized_into: int | None = None
+        """Set by a global relocalisation to the keyframe it found; the back end ties the next keyframe to it."""
 
     # ----------------------------------------------------------------- per frame
     def track(self, index: int, timestamp_s: float, rgb: np.ndarray, depth_m: np.ndarray | None) -> FrameResult:
@@ -163,8 +173,10 @@ class Frontend:
         if not self.keyframes:
             return self._start_map(index, timestamp_s, rgb, feats, np.eye(4), timings, new_map=False)
 
-        T_pred = self._T_last @ self._velocity
-        if self._velocity_known:
+        T_pred = None if self._T_last is None else self._T_last @ self._velocity
+        if T_pred is None:
+            result = None  # a loaded map: no pose yet, relocalise below
+        elif self._velocity_known:
             result = self._track_local_map(feats, T_pred, timings)
         else:
             # No motion model yet (just after a map start or a relocalisation): get a first pose from
@@ -176,17 +188,23 @@ class Frontend:
         state = "OK"
         if result is None:
             t0 = time.perf_counter()
-            result = self._relocalize(feats)
+            result = None if T_pred is None else self._relocalize(feats)
+            if result is None and self.relocalizer is not None:
+                result = self._relocalize_global(rgb, feats, timings)
             timings["relocalize"] = _ms(t0)
             state = "RELOCALIZED"
             if result is not None:
                 log.info("frame %d: relocalised with %d inliers", index, len(result[1]))
         if result is None:
+            if T_pred is None:
+                ref = self.keyframes[self.ref_kf_id if self.ref_kf_id is not None else -1]
+                return FrameResult(index, timestamp_s, ref.T_world_cam.copy(), "LOST", 0, 0, feats.uv,
+                                   np.zeros(len(feats), bool), timings_ms=timings)
             return self._lost(index, timestamp_s, rgb, feats, T_pred, timings)
 
         T_world_cam, matches, n_matches = result
         self._lost_count = 0
-        self._velocity = inv_se3(self._T_last) @ T_world_cam
+        self._velocity = np.eye(4) if self._T_last is None else inv_se3(self._T_last) @ T_world_cam
         self._velocity_known = state == "OK"
         self._T_last = T_world_cam
         tracked = np.zeros(len(feats), bool)
@@ -198,7 +216,9 @@ class Frontend:
         if self._ref_tracked is None:
             # Reference for the keyframe decision: what the first frame after a keyframe tracks.
             self._ref_tracked = len(matches)
-        if self._need_keyframe(T_world_cam, len(matches)):
+        if self.localize_only:
+            self._follow_reference(matches.pt)
+        elif self._need_keyframe(T_world_cam, len(matches)):
             frame.keyframe_id = self._insert_keyframe(index, timestamp_s, rgb, feats, T_world_cam, matches)
         timings["mapping"] = _ms(t0)
         return frame
@@ -269,8 +289,9 @@ class Frontend:
         return refine_pose(T_cw, self.map.xyz[pt], feats.uv[kp], d, self.K, self._bf, sigma)
 
     def _local_point_ids(self) -> np.ndarray:
-        """Alive points of the newest keyframe's covisibility window (ORB-SLAM's local map)."""
-        window = self.mapper.covis.local_window(self.keyframes[-1].id, self.cfg.local_keyframes, 1)
+        """Alive points of the reference keyframe's covisibility window (ORB-SLAM's local map)."""
+        ref = self.keyframes[-1].id if self.ref_kf_id is None else self.ref_kf_id
+        window = self.mapper.covis.local_window(ref, self.cfg.local_keyframes, 1)
         ids = np.unique(np.concatenate([self.keyframes[j].point_ids for j in window]))
         ids = ids[ids >= 0]
         return ids[self.map.alive[ids]]
@@ -327,11 +348,34 @@ class Frontend:
             return None
         return inv_se3(T_cw), _Matches(kp[inl][keep], pt[inl][keep]), len(kp)
 
+    def _relocalize_global(self, rgb: np.ndarray, feats: Features, timings: dict) -> tuple[np.ndarray, _Matches, int] | None:
+        """Relocalise against every keyframe (``slam.relocalization``): each hypothesis is confirmed by
+        tracking its keyframe's covisibility window from it; the first that tracks wins."""
+        ref = self.ref_kf_id
+        for kf_id, T in self.relocalizer.hypotheses(rgb, feats):
+            self.ref_kf_id = kf_id
+            res = self._track_local_map(feats, T, timings)
+            if res is not None:
+                self.relocalized_into = kf_id
+                return res
+        self.ref_kf_id = ref
+        return None
+
+    def _follow_reference(self, pt: np.ndarray) -> None:
+        """Localisation mode: the reference keyframe becomes the one observing most tracked points
+        (ORB-SLAM's ``UpdateLocalKeyFrames``), so the local map follows the camera through the map."""
+        counts: dict[int, int] = {}
+        for p in pt.tolist():
+            for k in self.map.obs[p]:
+                counts[k] = counts.get(k, 0) + 1
+        if counts:
+            self.ref_kf_id = max(counts, key=counts.get)
+
     def _lost(self, index, timestamp_s, rgb, feats, T_pred, timings) -> FrameResult:
         """Tracking failed: keep the predicted pose; after too many lost frames start a new map."""
         self._lost_count += 1
         log.warning("frame %d: tracking lost (%d in a row)", index, self._lost_count)
-        if self._lost_count >= self.cfg.max_lost_frames:
+        if self._lost_count >= self.cfg.max_lost_frames and not self.localize_only:
             res = self._start_map(index, timestamp_s, rgb, feats, T_pred, timings, new_map=True)
             if res.state == "INIT":
                 return res
@@ -403,6 +447,7 @@ class Frontend:
 
         kf = Keyframe(kf_id, index, timestamp_s, T_world_cam.copy(), feats, point_ids)
         self.keyframes.append(kf)
+        self.ref_kf_id = kf_id
         self._ref_tracked = None
         self._frames_since_kf = 0
         # Local mapping: observations, triangulation, fusion, culling, local BA (slam.local_mapping).

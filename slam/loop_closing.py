@@ -235,7 +235,7 @@ class LoopCloser:
         (needed only for ICP refinement). Returns the verified loops (at most one per keyframe).
         """
         cfg = self.cfg
-        self._point_sets[kf.id] = np.unique(kf.point_ids[kf.point_ids >= 0])
+        self.remember(kf)
         if cfg.icp_refine and depth_m is not None:
             self._clouds[kf.id] = depth_cloud(depth_m, self.K, cfg.icp_stride_px, cfg.icp_voxel_m, cfg.icp_max_depth_m)
         if self.encoder is None:
@@ -276,6 +276,10 @@ class LoopCloser:
             if found is not None:
                 return [found]
         return []
+
+    def remember(self, kf: Keyframe) -> None:
+        """Note which map points ``kf`` observes (neighbours share points; they are never loops)."""
+        self._point_sets[kf.id] = np.unique(kf.point_ids[kf.point_ids >= 0])
 
     def propose(self, query: Keyframe, match: Keyframe, score: float = float("nan")) -> LoopCandidate | None:
         """Check one externally proposed pair (window, covisibility, verification, no consistency).

@@ -500,6 +500,48 @@ class PoseGraph:
         self._refresh_estimate()
         return float(self._graph().error(self._values))
 
+    # ------------------------------------------------------------- saving and loading
+    def state(self) -> dict:
+        """The whole graph as plain arrays (a saved map, ``maps.map_file``): ids (K,) int64, values
+        (K, 4, 4) current estimates, prior_ids (P,) and priors (P, 4, 4) their means, and per edge
+        ij (E, 2) int64, T (E, 4, 4), sqrt_info (E, d, d), kind (E,) 0 odometry / 1 loop,
+        active (E,) bool, chi2 (E,)."""
+        self._refresh_estimate()
+        d = self.cfg.dof
+        E = self.edges
+        return {
+            "ids": np.asarray(self._ids, np.int64),
+            "values": np.array([self._value(self._values, k) for k in self._ids]).reshape(-1, 4, 4),
+            "prior_ids": np.asarray([k for k, _ in self._priors], np.int64),
+            "priors": np.array([from_gtsam(f.prior()) for _, f in self._priors]).reshape(-1, 4, 4),
+            "ij": np.array([(e.i, e.j) for e in E], np.int64).reshape(-1, 2),
+            "T": np.array([e.T_i_j for e in E]).reshape(-1, 4, 4),
+            "sqrt_info": np.array([e.sqrt_info for e in E]).reshape(-1, d, d),
+            "kind": np.array([e.kind == "loop" for e in E], np.int8),
+            "active": np.array([e.active for e in E], bool),
+            "chi2": np.array([e.chi2 for e in E], np.float64),
+        }
+
+    @classmethod
+    def from_state(cls, state: dict, cfg: PoseGraphConfig | None = None) -> "PoseGraph":
+        """Rebuild a graph saved by ``state`` (same mode): its estimate, priors, odometry and loops,
+        pruned loops kept as pruned. The next keyframe restarts ISAM2 from the saved estimate."""
+        graph = cls(cfg)
+        for k, S in zip(state["ids"].tolist(), state["values"]):
+            graph._values.insert(k, to_gtsam(S, graph.mode))
+            graph._append_id(k)
+        for k, S in zip(state["prior_ids"].tolist(), state["priors"]):
+            graph._add_prior(k, S)
+        for (i, j), T, R, kind, active, chi2 in zip(state["ij"].tolist(), state["T"], state["sqrt_info"],
+                                                    state["kind"].tolist(), state["active"].tolist(), state["chi2"]):
+            e = graph._add_edge(i, j, T, R, "loop" if kind else "odometry")
+            e.active, e.chi2 = bool(active), float(chi2)
+            if not e.active:
+                e.pruned_reason = "pruned before the map was saved"
+        graph._n_solved_edges = len(graph.edges)
+        graph._isam_in_sync = False
+        return graph
+
     # ------------------------------------------------------------- g2o
     def write_g2o(self, path: str | Path) -> None:
         """Write the current estimate, the odometry and the active loops as a g2o SE(3) graph (se3 mode only)."""

@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict
 
 from slam.depth import DepthConfig, DepthPredictor, DepthSource, build_depth_source
 from slam.frontend import FrameResult, Frontend, FrontendConfig, Keyframe
+from slam.relocalization import RelocalizationConfig
 from slam.types import Camera, Frame
 
 log = logging.getLogger(__name__)
@@ -32,6 +33,9 @@ class SlamConfig(BaseModel):
     """Depth source."""
     frontend: FrontendConfig = FrontendConfig()
     """Tracking and keyframes."""
+    relocalization: RelocalizationConfig = RelocalizationConfig()
+    """Relocalisation against every keyframe (place recognition + PnP RANSAC) of lost frames and of
+    the first frame on a loaded map."""
 
 
 class SlamSystem:
