@@ -409,6 +409,19 @@ def bench_tracking(
     run_bench(path, sequence, n_frames, depth.value, str(depth_weights) if depth_weights else None)
 
 
+@bench_app.command("map")
+def bench_map_cmd(
+    path: Optional[Path] = typer.Argument(None, help="KITTI stereo root (default: kitti_odometry_06_f0000-0050_stereo in the shared data)."),
+    sequence: str = typer.Option("06", "--sequence", "-s"),
+    start: list[int] = typer.Option([20, 35], "--start", help="Start index of a --localize run (repeatable)."),
+    out_dir: Optional[Path] = typer.Option(None, "--out-dir", "-o", help="Where the runs go (default: a temporary folder)."),
+) -> None:
+    """Map, save, then --localize in the saved map from other start indices: ATE against the mapping run, load time, size per keyframe."""
+    from app.bench_map import bench_map
+
+    bench_map(_shared_default(path, "kitti_odometry_06_f0000-0050_stereo", "a KITTI stereo root"), sequence, tuple(start), out_dir)
+
+
 @bench_app.command("frontend")
 def bench_frontend(
     path: Optional[Path] = typer.Argument(None, help="KITTI stereo root (default: kitti_odometry_06_f0000-0050_stereo in the shared data)."),
