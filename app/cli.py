@@ -89,6 +89,9 @@ def _print_summary(summary) -> None:
     lp = (summary.metrics or {}).get("loops")
     if lp:
         t.add_row("loops", f"{lp['loops_accepted']} accepted / {lp['loops_rejected']} rejected of {lp['loops_proposed']} proposals")
+        if lp.get("maps_merged") or lp.get("maps", 1) > 1:
+            t.add_row("maps (atlas)", f"{lp['maps']} at the end; {lp['maps_merged']} merge(s) of "
+                      f"{lp['maps'] + lp['maps_merged']} maps started")
     before = (summary.metrics or {}).get("trajectory_before_loops")
     if before:
         t.add_row("ATE SE(3) before loops", f"{before['ate_se3']['rmse']:.4f} m")

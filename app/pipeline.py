@@ -317,7 +317,7 @@ class Pipeline:
                     t_out = time.perf_counter()
                     self.trajectory.append((i, result.timestamp_s, result.T_world_cam))
                     # The frame's row first, then its keyframe: keyframes.csv never runs ahead of the poses.
-                    writer.frame(result, (time.perf_counter() - t0) * 1000.0)
+                    writer.frame(result, (time.perf_counter() - t0) * 1000.0, self.system.frontend.map_id)
                     if result.keyframe_id is not None:
                         writer.keyframe(kfs[result.keyframe_id])
                         if result.keyframe_id % cfg.output.map_every_n_keyframes == 0:
@@ -332,7 +332,7 @@ class Pipeline:
                         # A killed run (kill -9) keeps map points and a status at most this old (the
                         # semantic files, costlier to build, follow map_every_n_keyframes).
                         if len(kfs) > kf_flushed:
-                            writer.map_points(self.system.frontend.map)
+                            writer.map_points(self.system.frontend.map, kfs)
                             kf_flushed = len(kfs)
                         writer.metrics(self._live_metrics(summary))
                         t_flush = time.perf_counter()
@@ -365,7 +365,7 @@ class Pipeline:
         return summary
 
     def _write_maps(self, writer: ResultsWriter) -> None:
-        writer.map_points(self.system.frontend.map)
+        writer.map_points(self.system.frontend.map, self.system.keyframes)
         if self.semantic is not None:
             self.semantic.write(writer.dir)
         self._save_map(writer)
@@ -447,7 +447,7 @@ class Pipeline:
         writer.poses.rewrite(ts, poses)
         recorded = {i for i, _, _ in self.trajectory}
         writer.rewrite_keyframes([kf for kf in sysm.keyframes if kf.frame_index in recorded])
-        writer.map_points(sysm.frontend.map)
+        writer.map_points(sysm.frontend.map, sysm.keyframes)
         ds = self.dataset
         if ds.gt_poses is not None and summary.n_frames >= 3:
             sl = slice(self.indices.start, self.indices.start + summary.n_frames)

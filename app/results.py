@@ -10,9 +10,10 @@ to a run once it has processed its first frame, so a run that fails at start lea
 - ``poses_tum.txt``      every frame, TUM format (timestamp tx ty tz qx qy qz qw), appended per frame
 - ``poses_kitti.txt``    every frame, KITTI format (3x4 row-major), appended per frame
 - ``gt_tum.txt`` / ``gt_kitti.txt``  ground truth of the processed frames, when the dataset has it
-- ``keyframes.csv``      keyframe id, frame index, timestamp, pose (tx ty tz qx qy qz qw)
+- ``keyframes.csv``      keyframe id, frame index, timestamp, pose (tx ty tz qx qy qz qw), map id (atlas)
 - ``timings.csv``        per frame: state, matches, inliers, keyframe id, milliseconds per module
-- ``map_points.npz``     xyz (M, 3) float64 world metres, rgb (M, 3) uint8, ref_kf (M,), rewritten periodically
+- ``map_points.npz``     xyz (M, 3) float64 world metres, rgb (M, 3) uint8, ref_kf (M,), map_id (M,), rewritten periodically
+- ``map.npz``            the saved map (``maps.map_file``): reloadable with ``--map``
 - ``loops.csv``          every loop proposal and its fate (accepted, or rejected with reason and figures);
                          the header alone when there were none
 - ``semslam.log``        the log
@@ -40,7 +41,7 @@ from slam.errors import OutputError
 from slam.files import AppendFile, atomic_savez, atomic_write_text, describe_os_error
 from slam.metrics import TrajectoryWriter, write_kitti, write_tum
 
-KEYFRAME_COLUMNS = ["kf_id", "frame_index", "timestamp_s", "tx", "ty", "tz", "qx", "qy", "qz", "qw"]
+KEYFRAME_COLUMNS = ["kf_id", "frame_index", "timestamp_s", "tx", "ty", "tz", "qx", "qy", "qz", "qw", "map_id"]
 TIMING_COLUMNS = ["depth", "features", "matching", "pnp", "refine", "relocalize", "mapping"]
 
 
@@ -135,7 +136,7 @@ def pose_to_tum_fields(T: np.ndarray) -> list[float]:
 
 
 def _keyframe_row(kf) -> list:
-    return [kf.id, kf.frame_index, f"{kf.timestamp_s:.9f}", *[f"{v:.9f}" for v in pose_to_tum_fields(kf.T_world_cam)]]
+    return [kf.id, kf.frame_index, f"{kf.timestamp_s:.9f}", *[f"{v:.9f}" for v in pose_to_tum_fields(kf.T_world_cam)], kf.map_id]
 
 
 def _csv_text(*rows: list) -> str:
@@ -171,7 +172,7 @@ class ResultsWriter:
             self.poses = TrajectoryWriter(self.dir / "poses_tum.txt", self.dir / "poses_kitti.txt")
             self._kf = self._open("keyframes.csv", _csv_text(KEYFRAME_COLUMNS))
             self._t = self._open("timings.csv", _csv_text(["frame_index", "state", "n_matches", "n_inliers", "keyframe_id",
-                                                         *[f"{c}_ms" for c in TIMING_COLUMNS], "other_ms", "total_ms"]))
+                                                         *[f"{c}_ms" for c in TIMING_COLUMNS], "other_ms", "total_ms", "map_id"]))
             self._loop_fields = list(LOOP_RECORD_FIELDS)
             self._loops = self._open("loops.csv", _csv_text(self._loop_fields))
             self._log_handler = _LogFile(self.dir / "semslam.log")
@@ -199,14 +200,14 @@ class ResultsWriter:
         write_tum(self.dir / "gt_tum.txt", timestamps_s, poses)
         write_kitti(self.dir / "gt_kitti.txt", poses)
 
-    def frame(self, result, total_ms: float) -> None:
+    def frame(self, result, total_ms: float, map_id: int = 0) -> None:
         self.poses.append(result.timestamp_s, result.T_world_cam)
         t = result.timings_ms
         known = [t.get(c, 0.0) for c in TIMING_COLUMNS]
         other = sum(v for k, v in t.items() if k not in TIMING_COLUMNS)
         self._t.write(_csv_text([result.index, result.state, result.n_matches, result.n_inliers,
                                  "" if result.keyframe_id is None else result.keyframe_id,
-                                 *[f"{v:.3f}" for v in known], f"{other:.3f}", f"{total_ms:.3f}"]))
+                                 *[f"{v:.3f}" for v in known], f"{other:.3f}", f"{total_ms:.3f}", map_id]))
 
     def keyframe(self, kf) -> None:
         self._kf.write(_csv_text(_keyframe_row(kf)))
@@ -219,11 +220,16 @@ class ResultsWriter:
         self._kf = AppendFile(self.dir / "keyframes.csv", "a")
         self._files.append(self._kf)
 
-    def map_points(self, mp) -> None:
-        """Atomically (re)write the map points (every live one, those of earlier maps included)."""
+    def map_points(self, mp, keyframes=None) -> None:
+        """Atomically (re)write the map points (every live one, those of earlier maps included);
+        ``map_id`` is the map of each point's keyframe (given the keyframes)."""
         alive = mp.alive
+        extra = {}
+        if keyframes:
+            kf_map = np.array([kf.map_id for kf in keyframes], np.int64)
+            extra["map_id"] = kf_map[np.clip(mp.ref_kf[alive], 0, len(kf_map) - 1)]
         atomic_savez(self.dir / "map_points.npz", xyz=mp.xyz[alive], rgb=mp.color[alive], ref_kf=mp.ref_kf[alive],
-                     point_id=np.nonzero(alive)[0])
+                     point_id=np.nonzero(alive)[0], **extra)
 
     def loop(self, row: dict) -> None:
         """Append one loop proposal and its fate to ``loops.csv``."""

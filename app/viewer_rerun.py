@@ -95,6 +95,8 @@ _UNTRACKED_RGB = np.array([230, 50, 50], np.uint8)
 _TRAJ_RGB = (255, 150, 0)
 _GT_RGB = (40, 200, 90)
 _KF_RGB = (90, 140, 255, 170)
+_MAP_RGB = ((255, 150, 60, 200), (200, 90, 255, 200), (60, 220, 200, 200))
+"""Keyframes of the atlas's maps 1, 2, 3, ... (map 0 keeps ``_KF_RGB``)."""
 _CAMERA_RGB = (255, 230, 0)
 _LOOP_ACCEPTED_RGB = (0, 230, 255)
 _LOOP_REJECTED_RGB = (255, 40, 40, 110)  # translucent: there are many
@@ -286,6 +288,7 @@ class RerunViewer:
         self._gt: np.ndarray | None = None
         self._frustum: list[np.ndarray] | None = None
         self._kf_poses: dict[int, np.ndarray] = {}
+        self._kf_map: dict[int, int] = {}
         self._n_kf_seen = 0
         self._n_loops_logged = -1
         self._objects_logged = False
@@ -372,9 +375,10 @@ class RerunViewer:
             self._log_keyframes(kfs, corrected)
             self.log_trajectory("world/trajectory/estimated", self._poses[:self._n_poses, :3, 3], _TRAJ_RGB)
             n_kf = len(kfs)
-            if corrected or (n_kf - 1) % self.cfg.map_every_n_keyframes == 0 or n_kf <= 1:
+            first = self._n_kf_seen == 0  # a loaded map (--map) is shown on the first frame
+            if corrected or first or (n_kf - 1) % self.cfg.map_every_n_keyframes == 0 or n_kf <= 1:
                 self._log_map(state)
-            if corrected or (n_kf - 1) % self.cfg.objects_every_n_keyframes == 0:
+            if corrected or first or (n_kf - 1) % self.cfg.objects_every_n_keyframes == 0:
                 self._log_objects(state)
             self._n_kf_seen = n_kf
         self._log_loops(kfs, state, force=bool(corrected))
@@ -600,8 +604,12 @@ class RerunViewer:
             path = f"world/keyframes/{kf.id}"
             T = kf.T_world_cam
             self.rec.log(path, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
-            if new:
-                self.rec.log(path, rr.LineStrips3D(self._frustum, colors=_KF_RGB, radii=rr.Radius.ui_points(0.75)))
+            # Keyframes of the atlas's other maps in other colours (a merge recolours them).
+            m = int(getattr(kf, "map_id", 0))
+            if new or self._kf_map.get(kf.id) != m:
+                color = _KF_RGB if m == 0 else _MAP_RGB[(m - 1) % len(_MAP_RGB)]
+                self.rec.log(path, rr.LineStrips3D(self._frustum, colors=color, radii=rr.Radius.ui_points(0.75)))
+                self._kf_map[kf.id] = m
             self._kf_poses[kf.id] = np.array(T, np.float64)
 
     def log_trajectory(self, path: str, positions: np.ndarray, color, static: bool = False) -> None:

@@ -83,19 +83,19 @@ class SavedMap:
 # ----------------------------------------------------------------------------- writing
 
 
-def map_contents(system, backend, semantic=None, dataset: dict | None = None, map_ids: np.ndarray | None = None,
+def map_contents(system, backend, semantic=None, dataset: dict | None = None,
                  sessions: list[dict] | None = None) -> tuple[dict, dict[str, np.ndarray]]:
     """(manifest, arrays) of the running system's map (module docstring for each entry).
 
     system: ``slam.system.SlamSystem``; backend: ``slam.backend.Backend``; semantic:
-    ``maps.semantic_map.SemanticMap`` or None. map_ids: (K,) int64 map of each keyframe (default 0).
+    ``maps.semantic_map.SemanticMap`` or None.
     """
     fe = system.frontend
     kfs, mp = fe.keyframes, fe.map
     K = len(kfs)
     a: dict[str, np.ndarray] = {}
     a["kf.id"] = np.array([kf.id for kf in kfs], np.int64)
-    a["kf.map_id"] = np.zeros(K, np.int64) if map_ids is None else np.asarray(map_ids, np.int64)
+    a["kf.map_id"] = np.array([kf.map_id for kf in kfs], np.int64)
     a["kf.frame_index"] = np.array([kf.frame_index for kf in kfs], np.int64)
     a["kf.timestamp_s"] = np.array([kf.timestamp_s for kf in kfs], np.float64)
     a["kf.T_world_cam"] = np.array([kf.T_world_cam for kf in kfs]).reshape(-1, 4, 4)
@@ -300,7 +300,8 @@ def restore_map(saved: SavedMap, system, backend, semantic=None) -> None:
         parent = int(a["kf.parent"][i])
         kfs.append(Keyframe(int(a["kf.id"][i]), int(a["kf.frame_index"][i]), float(a["kf.timestamp_s"][i]),
                             a["kf.T_world_cam"][i].copy(), feats, a["feat.point_id"][s].copy(), bool(a["kf.culled"][i]),
-                            None if parent < 0 else parent, a["kf.T_parent_kf"][i].copy() if parent >= 0 else None))
+                            None if parent < 0 else parent, a["kf.T_parent_kf"][i].copy() if parent >= 0 else None,
+                            int(a["kf.map_id"][i])))
     if any(kf.id != j for j, kf in enumerate(kfs)):
         raise MapError(f"{p}: keyframe ids are not 0..{len(kfs) - 1} in order; the file is damaged")
     fe.keyframes[:] = kfs  # in place: local mapping and the semantic map hold the same list

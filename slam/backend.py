@@ -61,6 +61,7 @@ class Backend:
         self.mode = cfg.pose_graph.mode
         self.loop_closer = LoopCloser(cfg.loop_closing, frontend.camera, encoder, self.mode, on_record)
         self.n_corrections = 0
+        self.n_merges = 0
         # S_world_kf as the frontend holds each keyframe: its pose and the scale applied to its points.
         self._held: dict[int, np.ndarray] = {}
         self._tracked: dict[int, np.ndarray] = {}
@@ -89,7 +90,11 @@ class Backend:
             prev, self.frontend.relocalized_into = self.frontend.relocalized_into, None
             if prev not in self._held:
                 prev = self._last_kf
-            self.graph.add_keyframe(kf.id, T, T_prev_kf=inv_sim(self._held[prev]) @ T, prev_id=prev)
+            if self.frontend.keyframes[prev].map_id != kf.map_id:
+                # The first keyframe of a new map (after tracking loss): its own component, no odometry across the gap.
+                self.graph.add_keyframe(kf.id, T, anchor=True)
+            else:
+                self.graph.add_keyframe(kf.id, T, T_prev_kf=inv_sim(self._held[prev]) @ T, prev_id=prev)
         self._held[kf.id] = T.copy()
         self._last_kf = kf.id
         depth = None
@@ -114,11 +119,29 @@ class Backend:
         are re-measured between the held poses, so the loop correction keeps the BA's refinement.
         """
         row = cand.row
-        self.graph.reset_odometry(self._held)
+        kfs = self.frontend.keyframes
+        map_q, map_m = kfs[cand.query_kf].map_id, kfs[cand.match_kf].map_id
         q_before = self._held[cand.query_kf].copy()
+        merged = []
+        if map_q != map_m:
+            merged = self._move_map(map_q, cand)
+        self.graph.reset_odometry(self._held)
+        if merged:
+            self.graph.reanchor(merged, self._held)
         edge = self.graph.add_loop(cand.match_kf, cand.query_kf, cand.S_match_query)
         row["chi2"] = edge.chi2
         if edge.active:
+            if merged:
+                # Map merging (ORB-SLAM3 Atlas, Campos et al. 2021, Sec. VI): the query's map joins the
+                # match's, held from now on through the loop factor and optimised with it.
+                self.graph.drop_priors(merged)
+                for k in merged:
+                    kfs[k].map_id = map_m
+                if self.frontend.map_id == map_q:
+                    self.frontend.map_id = map_m
+                self.n_merges += 1
+                row["detail"] = f"{row['detail']}; map {map_q} merged into map {map_m}"
+                log.info("maps merged: map %d (%d keyframes) into map %d", map_q, len(merged), map_m)
             self._apply_correction()
             row["status"], row["reason"] = "accepted", "accepted"
             moved = float(np.linalg.norm(self._held[cand.query_kf][:3, 3] - q_before[:3, 3]))
@@ -166,6 +189,8 @@ class Backend:
             "loop_factors_active": len(self.graph.active_loops),
             "loop_factors_pruned": len(self.graph.loops) - len(self.graph.active_loops),
             "corrections": self.n_corrections,
+            "maps_merged": self.n_merges,
+            "maps": len({kf.map_id for kf in self.frontend.keyframes}),
             "last_solve_ms": None if res is None else res.time_ms,
         }
 
@@ -192,6 +217,20 @@ class Backend:
             self.loop_closer.remember(kf)
 
     # ------------------------------------------------------------- internals
+    def _move_map(self, map_id: int, cand: LoopCandidate) -> list[int]:
+        """Move every keyframe of map ``map_id`` (and its points) by the verified loop's transform into
+        the match's map frame: S_world_query becomes S_world_match S_match_query. Returns the keyframe ids moved."""
+        D = self._held[cand.match_kf] @ cand.S_match_query @ inv_sim(self._held[cand.query_kf])
+        if self.mode == "se3":
+            D = rigid(D)
+        s = float(np.cbrt(np.linalg.det(D[:3, :3])))
+        ids = [k for k in self._held if self.frontend.keyframes[k].map_id == map_id]
+        moved = {k: D @ self._held[k] for k in ids}
+        self.frontend.apply_correction({k: rigid(S) for k, S in moved.items()},
+                                       {k: s for k in ids} if self.mode == "sim3" else None)
+        self._held.update(moved)
+        return ids
+
     def _apply_correction(self) -> None:
         S = self.graph.similarities()
         poses, scales = {}, {}

@@ -156,6 +156,8 @@ class Frontend:
         relocalised into; in localisation mode the keyframe sharing most of the frame's points)."""
         self.relocalized_into: int | None = None
         """Set by a global relocalisation to the keyframe it found; the back end ties the next keyframe to it."""
+        self.map_id = 0
+        """The active map of the atlas: new keyframes join it; a new map after tracking loss gets a new id."""
 
     # ----------------------------------------------------------------- per frame
     def track(self, index: int, timestamp_s: float, rgb: np.ndarray, depth_m: np.ndarray | None) -> FrameResult:
@@ -174,6 +176,10 @@ class Frontend:
             return self._start_map(index, timestamp_s, rgb, feats, np.eye(4), timings, new_map=False)
 
         T_pred = None if self._T_last is None else self._T_last @ self._velocity
+        if T_pred is not None and self._lost_count >= self.cfg.max_lost_frames and not self.localize_only:
+            # The active map is lost (ORB-SLAM3's Atlas): it is kept, and a new map starts on the
+            # first frame that can carry one; place recognition merges the two later.
+            return self._lost(index, timestamp_s, rgb, feats, T_pred, timings)
         if T_pred is None:
             result = None  # a loaded map: no pose yet, relocalise below
         elif self._velocity_known:
@@ -357,6 +363,7 @@ class Frontend:
             res = self._track_local_map(feats, T, timings)
             if res is not None:
                 self.relocalized_into = kf_id
+                self.map_id = self.keyframes[kf_id].map_id
                 return res
         self.ref_kf_id = ref
         return None
@@ -392,7 +399,8 @@ class Frontend:
         if new_map:
             # The old local map could not be recovered. Its points stay alive for the outputs; the
             # new map's covisibility window (the local map) never reaches them, so tracking ignores them.
-            log.warning("frame %d: starting a new map after %d lost frames", index, self._lost_count)
+            self.map_id = max(kf.map_id for kf in self.keyframes) + 1
+            log.warning("frame %d: starting map %d after %d lost frames", index, self.map_id, self._lost_count)
         self._T_last = T_world_cam
         self._velocity = np.eye(4)
         self._velocity_known = False
@@ -445,7 +453,7 @@ class Frontend:
             point_ids[new] = mp.add(transform(T_world_cam, feats.xyz_cam[new]), feats.desc[new],
                                     1.0 / (cfg.depth_sigma_per_m2 * z ** 2) ** 2, kf_id, color)
 
-        kf = Keyframe(kf_id, index, timestamp_s, T_world_cam.copy(), feats, point_ids)
+        kf = Keyframe(kf_id, index, timestamp_s, T_world_cam.copy(), feats, point_ids, map_id=self.map_id)
         self.keyframes.append(kf)
         self.ref_kf_id = kf_id
         self._ref_tracked = None

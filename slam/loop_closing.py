@@ -4,12 +4,13 @@ For each new keyframe (ORB-SLAM2's ``LoopClosing`` in our terms):
 
 1. **Query** the place database (a ``PlaceEncoder``: a descriptor per image; one call scores a
    query against every stored keyframe), then store the keyframe.
-2. **Filter**: skip the recent window (``exclude_recent_kfs``) and keyframes that share map points
+2. **Filter**: skip the recent window (``exclude_recent_kfs``, within the query's map) and keyframes that share map points
    with the query (they are neighbours, not loops); keep candidates scoring above the threshold,
    the larger of ``min_score`` and (ORB-SLAM2's rule) the lowest score of the query's covisible
    neighbours.
 3. **Consistency**: a candidate counts once its neighbourhood (ids within
-   ``consistency_radius_kfs``) has been proposed by ``min_consistent`` consecutive keyframes.
+   ``consistency_radius_kfs``) has been proposed by ``min_consistent`` consecutive keyframes; a
+   candidate in another map of the atlas goes to verification at once (a merge).
 4. **Verification** (``verify``): ORB matches between the two keyframes' descriptors; SE(3) mode:
    PnP + RANSAC of the candidate's depth points against the query's keypoints; Sim(3) mode:
    3D-3D Umeyama + RANSAC with scale; then guided matching by projection, refinement on
@@ -248,7 +249,10 @@ class LoopCloser:
             return []
 
         # Covisible neighbours (looked for among the recent keyframes) set the relative threshold.
-        recent = ids > kf.id - cfg.exclude_recent_kfs
+        # Recency is within a map: a keyframe of another map of the atlas is never a neighbour, and
+        # finding it right after a tracking loss is what merges the two maps (ORB-SLAM3's merge detection).
+        same_map = np.array([keyframes[i].map_id == kf.map_id for i in ids.tolist()], bool)
+        recent = (ids > kf.id - cfg.exclude_recent_kfs) & same_map
         near = np.nonzero(ids > kf.id - 2 * cfg.exclude_recent_kfs)[0]
         covisible = [j for j in near if self._shared_points(kf.id, int(ids[j])) >= cfg.covisible_min_shared]
         thr = cfg.min_score if cfg.min_score is not None else float(getattr(self.encoder, "min_score", 0.0))
@@ -268,7 +272,10 @@ class LoopCloser:
             return []
         for c, s, n in zip(cand_ids, cand_scores, counts):
             row = self._row(kf, keyframes[c], s, thr, n, "rejected", "")
-            if n < cfg.min_consistent:
+            # A candidate in another map (a merge) is verified at once: a map begun after a tracking
+            # loss has no earlier keyframes to have proposed it (ORB-SLAM3, Sec. VI-A, also verifies
+            # merges geometrically instead of waiting for consecutive detections).
+            if n < cfg.min_consistent and keyframes[c].map_id == kf.map_id:
                 row["reason"], row["detail"] = "not_consistent", f"{n} of {cfg.min_consistent} consecutive detections"
                 self.record(row)
                 continue
@@ -288,7 +295,7 @@ class LoopCloser:
         settle (``Backend.close_loop`` adds it to the graph and records the outcome).
         """
         row = self._row(query, match, score, float("nan"), 0, "rejected", "")
-        if match.id > query.id - self.cfg.exclude_recent_kfs:
+        if match.id > query.id - self.cfg.exclude_recent_kfs and match.map_id == query.map_id:
             row["reason"] = "too_recent"
             row["detail"] = f"{query.id - match.id} keyframes apart, fewer than {self.cfg.exclude_recent_kfs}"
             self.record(row)

@@ -21,7 +21,8 @@ class Keyframe:
 
     T_world_cam: (4, 4) float64. point_ids: (N,) int64 map point per keypoint, -1 for none.
     culled: removed by keyframe culling; it stays listed (results, pose graph) and its pose
-    follows ``parent`` through ``T_parent_kf`` (4, 4) float64.
+    follows ``parent`` through ``T_parent_kf`` (4, 4) float64. map_id: the map of the atlas it
+    belongs to (a new map starts after tracking loss; a merge relabels the merged map's keyframes).
     """
 
     id: int
@@ -33,6 +34,7 @@ class Keyframe:
     culled: bool = False
     parent: int | None = None
     T_parent_kf: np.ndarray | None = None
+    map_id: int = 0
 
 
 class MapPoints:

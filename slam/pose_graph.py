@@ -276,7 +276,7 @@ class PoseGraph:
 
     def add_keyframe(self, kf_id: int, T_world_kf: np.ndarray, T_prev_kf: np.ndarray | None = None,
                      prev_id: int | None = None, information: np.ndarray | None = None,
-                     sigmas: Sequence[float] | None = None) -> np.ndarray:
+                     sigmas: Sequence[float] | None = None, anchor: bool = False) -> np.ndarray:
         """Add a keyframe; the first one gets the prior, later ones an odometry factor; ISAM2 update.
 
         T_world_kf: (4, 4) float64 initial guess (rigid, or a similarity in sim3 mode); used only
@@ -285,13 +285,14 @@ class PoseGraph:
         tracking keeps the scale); None derives it from the current estimate of the previous
         keyframe and ``T_world_kf``. prev_id: the keyframe it is measured from (default: the last
         added). information (d, d) or sigmas (d,) override the configured odometry noise.
+        anchor: start a new connected component (a new map of an atlas) held by its own prior.
         Returns the keyframe's estimate (4, 4) after the update.
         """
         kf_id = int(kf_id)
         if kf_id in self._id_set:
             raise PoseGraphError(f"keyframe {kf_id} is already in the graph")
         T_world_kf = np.asarray(T_world_kf, np.float64)
-        if not self._ids:
+        if not self._ids or anchor:
             self._add_prior(kf_id, T_world_kf)
             self._append_id(kf_id)
             self._incremental([self._priors[-1][1]], [(kf_id, T_world_kf)])
@@ -499,6 +500,22 @@ class PoseGraph:
         """GTSAM's total error (0.5 sum of robust costs) of the active graph at the current estimate."""
         self._refresh_estimate()
         return float(self._graph().error(self._values))
+
+    def reanchor(self, kf_ids: Iterable[int], S_world_kf: dict[int, np.ndarray]) -> None:
+        """Move the priors of ``kf_ids`` (component anchors) to the poses ``S_world_kf`` (a map being merged)."""
+        ids = set(int(k) for k in kf_ids)
+        moved = [k for k, _ in self._priors if k in ids]
+        self._priors = [(k, f) for k, f in self._priors if k not in ids]
+        for k in moved:
+            self._add_prior(k, S_world_kf[k])
+        self._isam_in_sync = False
+
+    def drop_priors(self, kf_ids: Iterable[int]) -> None:
+        """Remove the priors of ``kf_ids``: after a merge the merged map is held through its loop factor.
+        The graph's first prior always stays (the gauge)."""
+        ids = set(int(k) for k in kf_ids)
+        self._priors = self._priors[:1] + [(k, f) for k, f in self._priors[1:] if k not in ids]
+        self._isam_in_sync = False
 
     # ------------------------------------------------------------- saving and loading
     def state(self) -> dict:

@@ -78,7 +78,8 @@ class SyntheticScene(Dataset):
     ~5 m closed loop whose last pose equals the first; "rotation": a yaw sweep of +-60 degrees in
     place; "line": a 2.5 m sideways straight line), ``depth_noise_m`` (depth noise std is
     ``depth_noise_m * z**2``, z in metres) and ``image_noise`` (std of additive gray noise, in 8-bit
-    levels). ``path`` is ignored. ``sequence`` is a label that defaults to the trajectory name; a
+    levels), ``blackout_start`` / ``blackout_frames`` (that many frames from that index show a black
+    image with no depth: a covered camera, for tracking loss and the atlas). ``path`` is ignored. ``sequence`` is a label that defaults to the trajectory name; a
     sequence equal to a trajectory name selects that trajectory.
 
     Attributes besides the ``Dataset`` ones: ``objects`` list of dicts with ``instance_id`` int,
@@ -111,6 +112,8 @@ class SyntheticScene(Dataset):
         trajectory: str = "loop",
         depth_noise_m: float = 0.0,
         image_noise: float = 0.0,
+        blackout_start: int = 0,
+        blackout_frames: int = 0,
     ) -> None:
         n_frames = _int_option("n_frames", n_frames, 2, 1_000_000)
         width = _int_option("width", width, 16, 4096)
@@ -118,6 +121,9 @@ class SyntheticScene(Dataset):
         seed = _int_option("seed", seed, 0, 2**63 - 1)
         depth_noise_m = _float_option("depth_noise_m", depth_noise_m)
         image_noise = _float_option("image_noise", image_noise)
+        blackout_start = _int_option("blackout_start", blackout_start, 0, 1_000_000)
+        blackout_frames = _int_option("blackout_frames", blackout_frames, 0, 1_000_000)
+        self.blackout = range(blackout_start, blackout_start + blackout_frames)
         if trajectory not in TRAJECTORIES:
             raise DatasetError(f"synthetic: unknown trajectory {trajectory!r}; expected one of {', '.join(TRAJECTORIES)}")
         if sequence in TRAJECTORIES and sequence != trajectory:
@@ -175,6 +181,8 @@ class SyntheticScene(Dataset):
             if self.image_noise > 0:
                 gray = rng.standard_normal(depth_m.shape, dtype=np.float32) * np.float32(self.image_noise)
                 rgb = np.clip(rgb.astype(np.float32) + gray[:, :, None], 0, 255).round().astype(np.uint8)
+        if i in self.blackout:
+            rgb, depth_m, mask = np.zeros_like(rgb), np.zeros_like(depth_m), np.zeros_like(mask)
         return Frame(
             index=i,
             timestamp_s=float(self.timestamps_s[i]),
