@@ -491,3 +491,29 @@ def test_backend_benchmark_runs_small():
     r = bench_graph(n_keyframes=1200, n_loops=5)
     assert r["keyframes"] == 1200 and r["loops"] == 6 and r["loops_pruned"] == 0
     assert all(np.isfinite(r[k]) for k in ("isam_ms_per_keyframe", "loops_solve_ms", "one_loop_ms"))
+
+
+def test_state_round_trip_keeps_loops_and_goes_on():
+    """``state`` / ``from_state`` (a saved map): same estimate, same loops (pruned ones stay pruned), and the
+    rebuilt graph takes new keyframes and loops."""
+    rng = np.random.default_rng(3)
+    g = PoseGraph(PoseGraphConfig())
+    T = np.eye(4)
+    for k in range(12):
+        step = np.eye(4)
+        step[:3, 3] = [0.5, 0.0, 0.02 * rng.standard_normal()]
+        g.add_keyframe(k, T @ step if k else T, T_prev_kf=None if k == 0 else step)
+        T = T @ step if k else T
+    good = np.linalg.inv(g.similarity(1)) @ g.similarity(10)
+    g.add_loop(1, 10, good)
+    bad = good.copy()
+    bad[:3, 3] += [3.0, 0.0, 0.0]
+    g.add_loop(2, 11, bad)
+    assert [e.active for e in g.loops] == [True, False]
+    h = PoseGraph.from_state(g.state(), PoseGraphConfig())
+    assert h.keyframe_ids == g.keyframe_ids and [e.active for e in h.loops] == [True, False]
+    for k in g.keyframe_ids:
+        np.testing.assert_allclose(h.similarity(k), g.similarity(k), atol=1e-9)
+    h.add_keyframe(12, h.similarity(11), T_prev_kf=np.eye(4))
+    e = h.add_loop(0, 12, np.linalg.inv(h.similarity(0)) @ h.similarity(12))
+    assert e.active and len(h) == 13

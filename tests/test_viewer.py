@@ -273,3 +273,21 @@ def test_running_ate_matches_metrics_ate():
     est[:, :3, 3] = gt[:, :3, 3] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T + [1.0, -2.0, 0.5] + rng.normal(scale=0.02, size=(40, 3))
     assert _ate_rmse(est[:, :3, 3], gt[:, :3, 3]) == pytest.approx(ate(est, gt, align="se3")["rmse"], rel=1e-9)
     assert _ate_rmse(np.zeros((3, 3)), np.zeros((3, 3))) is None
+
+
+def test_a_loaded_map_is_shown_from_the_first_frame(recorded_run, tmp_path):
+    """--map --localize: the saved map's points and keyframes are in the recording from the first frame on."""
+    cfg = load_config(None, {"dataset": {"loader": "synthetic", "options": {"n_frames": 30, "width": 320, "height": 240},
+                                         "start": 10, "n_frames": 5},
+                             "output": {"out_dir": str(tmp_path)}, "detector": {"name": "oracle"}, "loops": {"encoder": "none"},
+                             "map": {"load": str(recorded_run.summary.run_dir), "localize": True}})
+    viewer = RerunViewer("rrd", rrd_path=tmp_path / "loc.rrd")
+    p = Pipeline(cfg, viewer=viewer)
+    s = p.run(progress=False)
+    assert s.n_tracked == 5
+    rows = read_rrd(tmp_path / "loc.rrd")
+    maps = with_component(rows["/world/map/points"], "Points3D:positions")
+    assert maps[0]["frame"] == 10
+    assert n_values(maps[0], "Points3D:positions") == p.system.frontend.map.n_alive == recorded_run.summary.n_map_points
+    kf_ids = {int(k.rsplit("/", 1)[1]) for k in rows if k.startswith("/world/keyframes/")}
+    assert kf_ids == {kf.id for kf in recorded_run.pipeline.system.keyframes}
