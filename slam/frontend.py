@@ -203,6 +203,12 @@ class Frontend:
                 log.info("frame %d: relocalised with %d inliers", index, len(result[1]))
         if result is None:
             if T_pred is None:
+                # Not (yet) relocalised into a loaded map: after max_lost_frames a new map of the atlas starts.
+                self._lost_count += 1
+                if self._lost_count >= self.cfg.max_lost_frames and not self.localize_only:
+                    res = self._start_map(index, timestamp_s, rgb, feats, np.eye(4), timings, new_map=True)
+                    if res.state == "INIT":
+                        return res
                 ref = self.keyframes[self.ref_kf_id if self.ref_kf_id is not None else -1]
                 return FrameResult(index, timestamp_s, ref.T_world_cam.copy(), "LOST", 0, 0, feats.uv,
                                    np.zeros(len(feats), bool), timings_ms=timings)

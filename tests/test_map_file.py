@@ -1,5 +1,6 @@
 """The saved map (maps/map_file.py): round trip, a second session, localisation, bad files, ``maps info``."""
 
+import csv
 import json
 import sys
 import zipfile
@@ -12,6 +13,7 @@ from app.config import load_config
 from app.pipeline import Pipeline
 from maps.map_file import MAP_FILE, SCHEMA_VERSION, map_contents, read_map, restore_map, save_map
 from slam.errors import MapError
+from slam.metrics import evaluate
 
 SCENE = {"n_frames": 80, "width": 320, "height": 240}
 
@@ -108,6 +110,48 @@ def test_localize_adds_nothing_and_tracks_every_frame(mapped, tmp_path):
     assert summary.n_map_points == saved.manifest["counts"]["map_points_alive"]
     assert summary.metrics["trajectory"]["ate_se3"]["rmse"] < 0.02
     assert summary.metrics["map"]["localize_only"] is True
+
+
+class _NeverRelocalizes:
+    """Stand-in relocaliser that finds no pose: the frames come from a place the map does not know."""
+
+    n_calls = 0
+
+    def hypotheses(self, rgb, feats):
+        self.n_calls += 1
+        return iter(())
+
+
+def test_a_session_that_cannot_relocalise_starts_a_new_map_which_then_merges(mapped, tmp_path):
+    """The relocaliser finds nothing: after max_lost_frames a new map (id 1, its own graph component)
+    starts; the place is the loaded map's, so place recognition merges it into map 0 at once."""
+    saved = read_map(mapped)
+    n0 = saved.manifest["counts"]["keyframes"]
+    before = saved.arrays["kf.T_world_cam"]
+    p = Pipeline(_cfg(tmp_path, 40, 20, map={"load": str(mapped)}))
+    p.system.frontend.relocalizer = _NeverRelocalizes()
+    summary = p.run(progress=False)
+    lost = p.system.frontend.cfg.max_lost_frames
+    rows = list(csv.DictReader(open(summary.run_dir / "timings.csv")))
+    states = [r["state"] for r in rows]
+    assert states[: lost - 1] == ["LOST"] * (lost - 1) and states[lost - 1] == "INIT"
+    merged = [r for r in csv.DictReader(open(summary.run_dir / "loops.csv")) if "map 1 merged into map 0" in r["detail"]]
+    assert len(merged) == 1 and int(merged[0]["match_kf"]) < n0 <= int(merged[0]["query_kf"])
+    kfs = p.system.keyframes
+    assert len(kfs) > n0 and {kf.map_id for kf in kfs} == {0}
+    # Nothing of the loaded map was lost, and the new keyframes sit in its frame of reference.
+    assert summary.n_map_points > saved.manifest["counts"]["map_points_alive"]
+    np.testing.assert_allclose(kfs[0].T_world_cam, before[0], atol=1e-6)
+    ok = np.array([s != "LOST" for s in states])
+    ts, poses = p.final_poses()
+    ds = p.dataset
+    idx = np.array([int(r["frame_index"]) for r in rows])
+    assert evaluate(ts[ok], poses[ok], ds.timestamps_s[idx[ok]], ds.gt_poses[idx[ok]])["ate_se3"]["rmse"] < 0.05
+    gt_first = ds.gt_poses[0]
+    # Anchored on the loaded map's frame (its first camera): the new keyframes' positions match ground truth.
+    for kf in kfs[n0:]:
+        gt = np.linalg.inv(gt_first) @ ds.gt_poses[kf.frame_index]
+        assert np.linalg.norm(kf.T_world_cam[:3, 3] - gt[:3, 3]) < 0.05, kf.id
 
 
 def test_map_for_another_camera_is_refused(mapped, tmp_path):
