@@ -210,9 +210,17 @@ def read_map(path: str | Path) -> SavedMap:
     t0 = time.perf_counter()
     expected = f"expected a {FORMAT} file ({MAP_FILE} of a results folder)"
     try:
+        with open(p, "rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        raise MapError(f"{p}: cannot read it ({_short(e)})") from None
+    if head[:2] != b"PK":
+        kind = "empty" if not head else ("a numpy array" if head.startswith(b"\x93NUM") else "not a zip archive")
+        raise MapError(f"{p}: not a map ({kind}); {expected}")
+    try:
         z = np.load(p, allow_pickle=False)
     except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
-        raise MapError(f"{p}: not a readable map ({_short(e)}); {expected}") from None
+        raise MapError(f"{p}: not a readable map, the zip is truncated or damaged ({_short(e)}); {expected}") from None
     if not isinstance(z, np.lib.npyio.NpzFile):
         raise MapError(f"{p}: a single numpy array, not a map; {expected}")
     with z:

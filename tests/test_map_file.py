@@ -192,11 +192,12 @@ def _newer(src: Path, dst: Path) -> Path:
 
 
 @pytest.mark.parametrize("kind, needle", [
-    ("truncated", "not a readable map"),
+    ("truncated", "the zip is truncated or damaged"),
     ("other_npz", "not a semslam map (no manifest"),
-    ("text", "not a readable map"),
+    ("text", "not a map (not a zip archive)"),
     ("newer", f"map schema version {SCHEMA_VERSION + 1} is newer than this semslam reads ({SCHEMA_VERSION})"),
     ("missing", "no such map file"),
+    ("empty", "not a map (empty)"),
 ])
 def test_bad_map_files_fail_with_one_line(mapped, tmp_path, capsys, kind, needle):
     src = mapped / MAP_FILE
@@ -208,6 +209,8 @@ def test_bad_map_files_fail_with_one_line(mapped, tmp_path, capsys, kind, needle
         bad = mapped / "map_points.npz"
     elif kind == "text":
         bad.write_text("kf_id,frame_index\n0,0\n")
+    elif kind == "empty":
+        bad.write_bytes(b"")
     elif kind == "newer":
         _newer(src, bad)
     else:
