@@ -151,6 +151,11 @@ class Backend:
                      row["n_inliers"], moved)
         else:
             row["status"], row["reason"], row["detail"] = "rejected", "pruned_by_graph", edge.pruned_reason or ""
+            if merged:
+                # The merge did not hold: the map goes back where it was, a map of its own again.
+                self._move_map(map_q, LoopCandidate(cand.query_kf, cand.query_kf, inv_sim(self._held[cand.query_kf]) @ q_before))
+                self.graph.reset_odometry(self._held)
+                self.graph.reanchor(merged, self._held)
         self.loop_closer.record(row)
         return edge.active
 
