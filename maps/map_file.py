@@ -323,6 +323,8 @@ def restore_map(saved: SavedMap, system, backend, semantic=None) -> None:
         mp.obs[pt][k] = kp
     fe.mapper.covis.set_edges(a["covis"])
     fe.depth_scale = float(m.get("depth_scale", 1.0))
+    # A monocular session on a loaded map relocalises into it instead of initialising a new one.
+    fe._initializing = False
 
     # Pose graph, back end, place database.
     graph = {k[3:]: v for k, v in a.items() if k.startswith("pg.")}
