@@ -276,7 +276,7 @@ class PoseGraph:
 
     def add_keyframe(self, kf_id: int, T_world_kf: np.ndarray, T_prev_kf: np.ndarray | None = None,
                      prev_id: int | None = None, information: np.ndarray | None = None,
-                     sigmas: Sequence[float] | None = None) -> np.ndarray:
+                     sigmas: Sequence[float] | None = None, anchor: bool = False) -> np.ndarray:
         """Add a keyframe; the first one gets the prior, later ones an odometry factor; ISAM2 update.
 
         T_world_kf: (4, 4) float64 initial guess (rigid, or a similarity in sim3 mode); used only
@@ -285,13 +285,14 @@ class PoseGraph:
         tracking keeps the scale); None derives it from the current estimate of the previous
         keyframe and ``T_world_kf``. prev_id: the keyframe it is measured from (default: the last
         added). information (d, d) or sigmas (d,) override the configured odometry noise.
+        anchor: start a new connected component (a new map of an atlas) held by its own prior.
         Returns the keyframe's estimate (4, 4) after the update.
         """
         kf_id = int(kf_id)
         if kf_id in self._id_set:
             raise PoseGraphError(f"keyframe {kf_id} is already in the graph")
         T_world_kf = np.asarray(T_world_kf, np.float64)
-        if not self._ids:
+        if not self._ids or anchor:
             self._add_prior(kf_id, T_world_kf)
             self._append_id(kf_id)
             self._incremental([self._priors[-1][1]], [(kf_id, T_world_kf)])
@@ -499,6 +500,64 @@ class PoseGraph:
         """GTSAM's total error (0.5 sum of robust costs) of the active graph at the current estimate."""
         self._refresh_estimate()
         return float(self._graph().error(self._values))
+
+    def reanchor(self, kf_ids: Iterable[int], S_world_kf: dict[int, np.ndarray]) -> None:
+        """Move the priors of ``kf_ids`` (component anchors) to the poses ``S_world_kf`` (a map being merged)."""
+        ids = set(int(k) for k in kf_ids)
+        moved = [k for k, _ in self._priors if k in ids]
+        self._priors = [(k, f) for k, f in self._priors if k not in ids]
+        for k in moved:
+            self._add_prior(k, S_world_kf[k])
+        self._isam_in_sync = False
+
+    def drop_priors(self, kf_ids: Iterable[int]) -> None:
+        """Remove the priors of ``kf_ids``: after a merge the merged map is held through its loop factor.
+        The graph's first prior always stays (the gauge)."""
+        ids = set(int(k) for k in kf_ids)
+        self._priors = self._priors[:1] + [(k, f) for k, f in self._priors[1:] if k not in ids]
+        self._isam_in_sync = False
+
+    # ------------------------------------------------------------- saving and loading
+    def state(self) -> dict:
+        """The whole graph as plain arrays (a saved map, ``maps.map_file``): ids (K,) int64, values
+        (K, 4, 4) current estimates, prior_ids (P,) and priors (P, 4, 4) their means, and per edge
+        ij (E, 2) int64, T (E, 4, 4), sqrt_info (E, d, d), kind (E,) 0 odometry / 1 loop,
+        active (E,) bool, chi2 (E,)."""
+        self._refresh_estimate()
+        d = self.cfg.dof
+        E = self.edges
+        return {
+            "ids": np.asarray(self._ids, np.int64),
+            "values": np.array([self._value(self._values, k) for k in self._ids]).reshape(-1, 4, 4),
+            "prior_ids": np.asarray([k for k, _ in self._priors], np.int64),
+            "priors": np.array([from_gtsam(f.prior()) for _, f in self._priors]).reshape(-1, 4, 4),
+            "ij": np.array([(e.i, e.j) for e in E], np.int64).reshape(-1, 2),
+            "T": np.array([e.T_i_j for e in E]).reshape(-1, 4, 4),
+            "sqrt_info": np.array([e.sqrt_info for e in E]).reshape(-1, d, d),
+            "kind": np.array([e.kind == "loop" for e in E], np.int8),
+            "active": np.array([e.active for e in E], bool),
+            "chi2": np.array([e.chi2 for e in E], np.float64),
+        }
+
+    @classmethod
+    def from_state(cls, state: dict, cfg: PoseGraphConfig | None = None) -> "PoseGraph":
+        """Rebuild a graph saved by ``state`` (same mode): its estimate, priors, odometry and loops,
+        pruned loops kept as pruned. The next keyframe restarts ISAM2 from the saved estimate."""
+        graph = cls(cfg)
+        for k, S in zip(state["ids"].tolist(), state["values"]):
+            graph._values.insert(k, to_gtsam(S, graph.mode))
+            graph._append_id(k)
+        for k, S in zip(state["prior_ids"].tolist(), state["priors"]):
+            graph._add_prior(k, S)
+        for (i, j), T, R, kind, active, chi2 in zip(state["ij"].tolist(), state["T"], state["sqrt_info"],
+                                                    state["kind"].tolist(), state["active"].tolist(), state["chi2"]):
+            e = graph._add_edge(i, j, T, R, "loop" if kind else "odometry")
+            e.active, e.chi2 = bool(active), float(chi2)
+            if not e.active:
+                e.pruned_reason = "pruned before the map was saved"
+        graph._n_solved_edges = len(graph.edges)
+        graph._isam_in_sync = False
+        return graph
 
     # ------------------------------------------------------------- g2o
     def write_g2o(self, path: str | Path) -> None:
