@@ -198,6 +198,44 @@ def demo(
     _run_with_viewer(cfg, progress, viz, rrd, serve)
 
 
+@app.command()
+def batch(
+    spec: Optional[Path] = typer.Argument(None, help="Batch spec YAML (the matrix of runs; see app/batch.py)."),
+    address: Optional[str] = typer.Option(None, "--address", help="A running Ray cluster (ray start --head prints it; 'auto': the local one). Default: start Ray on this machine."),
+    workers: Optional[int] = typer.Option(None, "--workers", "-j", min=1, help="CPUs of the local Ray (runs at once = CPUs / each run's num_cpus). Default: all."),
+    out_dir: Optional[Path] = typer.Option(None, "--out-dir", "-o", help="Batch folder (overrides the spec's out_dir)."),
+    report: Optional[Path] = typer.Option(None, "--report", help="Only rebuild table.csv, table.md and comparison.png of this batch folder."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar over the batch."),
+) -> None:
+    """Run a matrix of runs as Ray tasks (finished runs are skipped on re-run); one table and one plot."""
+    from app.batch import expand, load_spec, run_batch, write_report
+    from slam.errors import ConfigError, SemslamError
+
+    if report is not None:
+        if spec is not None:
+            raise ConfigError("--report DIR rebuilds a batch folder's report: give no SPEC with it")
+        if not report.is_dir():
+            raise ConfigError(f"--report {report}: no such folder; expected a batch folder (with runs/) or results folders")
+        paths = write_report(report)
+        typer.echo("\n".join(str(p) for p in paths if p is not None))
+        return
+    if spec is None:
+        raise ConfigError("semslam batch needs SPEC.yaml (or --report DIR)")
+    s = load_spec(spec)
+    if out_dir is not None:
+        s = s.model_copy(update={"out_dir": str(out_dir)})
+    tasks = expand(s, spec)
+    res = run_batch(tasks, s.out_dir, address=address, workers=workers, progress=progress)
+    typer.echo(Path(res.table_md).read_text().rstrip())
+    n_bad = len(res.not_finished)
+    typer.echo(f"{len(tasks)} runs ({len(res.skipped)} already finished, skipped) in {res.wall_s:.1f} s; "
+               f"table: {res.table_csv}, {res.table_md}" + (f"; plot: {res.plot}" if res.plot else ""))
+    if n_bad:
+        first = next(r for r in res.not_finished)
+        raise SemslamError(f"{n_bad} of {len(tasks)} runs did not finish (first: {first.get('run_id')}: "
+                           f"{first.get('status')}: {first.get('error')}); see {res.table_md}")
+
+
 class TrajFormat(str, Enum):
     auto = "auto"
     tum = "tum"

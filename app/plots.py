@@ -162,3 +162,53 @@ def plot_run(run_dir: Path, align_mode: str = "se3") -> list[Path]:
     real = run_dir.resolve()
     title = f"{real.parent.name}/{real.name}"
     return plot_pair(est, gt, run_dir, "tum", "tum", align_mode, loops=accepted_loops(run_dir), title=title)
+
+
+def plot_batch(rows: list[dict], out: Path) -> Path:
+    """The comparison figure of a batch (``app.batch``): one panel per sequence, one bar group per
+    configuration with the ATE RMSE after SE(3) and Sim(3) alignment (mean over the finished
+    repeats, whiskers from min to max), the mean fps written above, runs that did not finish counted
+    under the configuration's name.
+
+    rows: ``app.batch.collect_rows`` (keys ``sequence``, ``config``, ``status``, ``ate_se3_m``,
+    ``ate_sim3_m``, ``fps``). The figure is written atomically to ``out`` (PNG).
+    """
+    import os
+
+    plt = _pyplot()
+    sequences = sorted({r["sequence"] or "?" for r in rows})
+    fig, axes = plt.subplots(1, len(sequences), figsize=(max(4.0, 3.2 * len(sequences)), 4.2), squeeze=False)
+    for ax, seq in zip(axes[0], sequences):
+        mine = [r for r in rows if (r["sequence"] or "?") == seq]
+        configs = sorted({r["config"] or "?" for r in mine})
+        for x, cfg in enumerate(configs):
+            runs = [r for r in mine if (r["config"] or "?") == cfg]
+            ok = [r for r in runs if r["status"] == "finished" and r["ate_se3_m"] is not None]
+            for dx, key, color in ((-0.18, "ate_se3_m", "tab:blue"), (0.18, "ate_sim3_m", "tab:orange")):
+                vals = np.array([r[key] for r in ok if r[key] is not None], float)
+                if len(vals):
+                    m = float(vals.mean())
+                    ax.bar(x + dx, m, width=0.34, color=color, yerr=[[m - vals.min()], [vals.max() - m]], capsize=3)
+            fps = [r["fps"] for r in ok if r["fps"] is not None]
+            top = max([r["ate_se3_m"] for r in ok] + [r["ate_sim3_m"] or 0 for r in ok] + [0.0])
+            if fps:
+                ax.text(x, top * 1.04, f"{np.mean(fps):.1f} fps", ha="center", va="bottom", fontsize=7)
+            bad = len(runs) - len(ok)
+            configs[x] = f"{cfg}\n{len(ok)} ok" + (f", {bad} not finished" if bad else "")
+        ax.set_xticks(range(len(configs)), configs, fontsize=7, rotation=20)
+        ax.set_title(seq, fontsize=9)
+        ax.set_ylabel("ATE RMSE (m)")
+        ax.grid(axis="y", alpha=0.3)
+        ax.set_ylim(bottom=0, top=ax.get_ylim()[1] * 1.12)
+    from matplotlib.patches import Patch
+
+    fig.legend(handles=[Patch(color="tab:blue", label="ATE SE(3)"), Patch(color="tab:orange", label="ATE Sim(3)")],
+               fontsize=7, loc="upper right")
+    fig.suptitle("batch: configurations per sequence (mean over repeats, min-max whiskers)", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 0.92, 1))
+    out = Path(out)
+    tmp = out.with_name(f".{out.stem}.{os.getpid()}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, out)
+    return out
