@@ -475,12 +475,20 @@ def _train_config(cls, config: Optional[Path], sets: list[str]):
 _CONFIG_OPT = typer.Option(None, "--config", "-c", help="YAML training config.")
 
 
+_NPROC_OPT = typer.Option(1, "--nproc", min=1, help="Data-parallel processes on this machine (DDP: gloo on CPU, NCCL with one GPU each); "
+                                                   "batch_size stays the global batch. Under torchrun leave it at 1.")
+
+
 @train_app.command("metricnet")
-def train_metricnet_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE.")) -> None:
+def train_metricnet_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE."),
+                        nproc: int = _NPROC_OPT) -> None:
     """MetricNet (seed 001) on place pairs from posed sequences or a loop ground-truth matrix."""
+    from nets.distributed import launch
     from nets.train_metricnet import MetricNetTrainConfig, train_metricnet
 
-    typer.echo(str(train_metricnet(_train_config(MetricNetTrainConfig, config, set_))))
+    cfg = _train_config(MetricNetTrainConfig, config, set_)
+    launch(train_metricnet, cfg, nproc)
+    typer.echo(str(Path(cfg.out_dir) / "best.pt"))
 
 
 @train_app.command("detector")
@@ -492,11 +500,15 @@ def train_detector_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = t
 
 
 @train_app.command("depth")
-def train_depth_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE.")) -> None:
+def train_depth_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE."),
+                    nproc: int = _NPROC_OPT) -> None:
     """The depth network (FCN-8s or the MobileNetV2 variant), supervised or self-supervised."""
+    from nets.distributed import launch
     from nets.train_depth import TrainDepthConfig, train_depth
 
-    typer.echo(str(train_depth(_train_config(TrainDepthConfig, config, set_))))
+    cfg = _train_config(TrainDepthConfig, config, set_)
+    launch(train_depth, cfg, nproc)
+    typer.echo(str(Path(cfg.out_dir) / "last.pth"))
 
 
 @app.command("eval-loops")

@@ -28,14 +28,18 @@ def berhu_threshold(residual: torch.Tensor) -> torch.Tensor:
     return (BERHU_FRACTION * residual.detach().abs().max()).clamp_min(1e-12)
 
 
+def berhu(x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+    """Reverse Huber of each residual ``x`` (any shape) at threshold ``c`` (a scalar tensor)."""
+    ax = x.abs()
+    return torch.where(ax <= c, ax, (x * x + c * c) / (2.0 * c))
+
+
 def berhu_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Mean reverse Huber of ``pred - target`` over ``mask`` with c from this batch (module docstring)."""
     if not bool(mask.any()):
         return _empty(pred)
     x = (pred - target)[mask]
-    c = berhu_threshold(x)
-    ax = x.abs()
-    return torch.where(ax <= c, ax, (x * x + c * c) / (2.0 * c)).mean()
+    return berhu(x, berhu_threshold(x)).mean()
 
 
 def scale_invariant_loss(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor, lam: float = 0.5) -> torch.Tensor:
@@ -72,9 +76,14 @@ def confidence_nll(pred: torch.Tensor, target: torch.Tensor, log_sigma: torch.Te
     """
     if not bool(mask.any()):
         return _empty(log_sigma)
+    return confidence_terms(pred, target, log_sigma, mask).mean()
+
+
+def confidence_terms(pred: torch.Tensor, target: torch.Tensor, log_sigma: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The per-pixel terms of ``confidence_nll`` over ``mask``: (M,) for the M valid pixels."""
     rel = ((pred.detach() - target).abs() / target)[mask]
     ls = log_sigma[mask]
-    return (rel * torch.exp(-ls) + ls).mean()
+    return rel * torch.exp(-ls) + ls
 
 
 def ssim_distance(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

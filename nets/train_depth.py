@@ -32,8 +32,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from nets.depth import DepthNetConfig, PredictorConfig, build_depth_net, model_from_checkpoint, read_checkpoint, save_checkpoint
 from nets.depth_data import AugmentConfig, DepthSample, DepthSourceConfig, TrainItem, load_source, make_item
-from nets.depth_losses import berhu_loss, confidence_nll, photometric_loss, scale_invariant_loss, smoothness_loss
+from nets.depth_losses import berhu, berhu_threshold, confidence_terms, photometric_loss, scale_invariant_loss, smoothness_loss
 from nets.depth_metrics import DepthMetricAccumulator
+from nets.distributed import DistContext, context
 from slam.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -88,7 +89,7 @@ class TrainDepthConfig(BaseModel):
     lr_gamma: float = Field(0.1, gt=0, le=1)
     """Step-decay factor (the seed: 0.1)."""
     batch_size: int = Field(4, ge=1)
-    """Images per step (the seed: 4)."""
+    """Images per step (the seed: 4); with several processes the global batch, split evenly between them."""
     iterations: int = Field(100_000, ge=1)
     """Optimiser steps (the seed: 100k)."""
     time_limit_min: float | None = Field(None, gt=0)
@@ -108,7 +109,7 @@ class TrainDepthConfig(BaseModel):
     out_dir: str = "weights/depth"
     """Where checkpoints and logs go (weights/ is not versioned)."""
     seed: int = 0
-    """Seed of sampling and augmentation."""
+    """Seed of the initial weights, the sampling order (DistributedSampler) and augmentation."""
     num_threads: int = Field(2, ge=1)
     """torch CPU threads for training."""
     progress: bool = True
@@ -129,24 +130,32 @@ def _to_batch(items: list[TrainItem]) -> dict[str, torch.Tensor]:
 
 
 def compute_loss(model: torch.nn.Module, items: list[TrainItem], loss_cfg: LossConfig,
-                 frozen: dict[str, torch.Tensor] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
+                 frozen: dict[str, torch.Tensor] | None = None, dist: DistContext | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """Forward one batch and sum the weighted loss terms. Returns (loss, {term: value}).
 
     frozen: the batched ``frozen_features`` of these items (cached), instead of running the prefix.
+    dist: with several processes, ``items`` is this rank's share of the global batch; berHu's c is
+    the maximum over the whole batch and the berHu and confidence means run over every rank's
+    valid pixels (``DistContext.global_mean``), so the step equals one process's on the whole batch.
+    The returned values are then the global batch's figures.
     """
-    b = _to_batch(items)
-    out = model(b["image"]) if frozen is None else model(frozen=frozen)
+    dist = dist or DistContext()
+    device = next(model.parameters()).device
+    b = {k: v.to(device) for k, v in _to_batch(items).items()}
+    out = model(b["image"]) if frozen is None else model(frozen={k: v.to(device) for k, v in frozen.items()})
     pred, gt = out["depth_m"], b["depth"]
     mask = gt > 0
     terms: dict[str, torch.Tensor] = {}
     if loss_cfg.berhu:
-        terms["berhu"] = loss_cfg.berhu * berhu_loss(pred, gt, mask)
+        x = (pred - gt)[mask]
+        c = dist.max(berhu_threshold(x) if x.numel() else torch.zeros((), device=device))
+        terms["berhu"] = loss_cfg.berhu * dist.global_mean(berhu(x, c.clamp_min(1e-12)).sum(), x.numel())
     if loss_cfg.scale_invariant:
         terms["scale_invariant"] = loss_cfg.scale_invariant * scale_invariant_loss(pred, gt, mask, loss_cfg.scale_invariant_lambda)
     if loss_cfg.smoothness:
         terms["smoothness"] = loss_cfg.smoothness * smoothness_loss(pred, b["plain"])
     if loss_cfg.confidence and "log_sigma" in out:
-        terms["confidence"] = loss_cfg.confidence * confidence_nll(pred, gt, out["log_sigma"], mask)
+        terms["confidence"] = loss_cfg.confidence * dist.global_mean(confidence_terms(pred, gt, out["log_sigma"], mask).sum(), int(mask.sum()))
     if loss_cfg.photometric:
         # Only items with neighbour images take part; all of a batch share the neighbour count.
         idx = [i for i, it in enumerate(items) if it.sources]
@@ -158,7 +167,7 @@ def compute_loss(model: torch.nn.Module, items: list[TrainItem], loss_cfg: LossC
     if not terms:
         raise ConfigError("every loss weight is 0: nothing to train")
     loss = sum(terms.values())
-    return loss, {k: float(v.detach()) for k, v in terms.items()}
+    return loss, dist.mean_over_ranks({k: float(v.detach()) for k, v in terms.items()})
 
 
 def validate(model: torch.nn.Module, samples: list[DepthSample], input_hw: tuple[int, int], aug: AugmentConfig) -> dict:
@@ -168,10 +177,11 @@ def validate(model: torch.nn.Module, samples: list[DepthSample], input_hw: tuple
     rng = np.random.default_rng(0)
     was_training = model.training
     model.eval()
+    device = next(model.parameters()).device
     with torch.inference_mode():
         for s in samples:
             it = make_item(s, input_hw, plain, rng)
-            pred = model(_to_batch([it])["image"])["depth_m"][0, 0].numpy()
+            pred = model(_to_batch([it])["image"].to(device))["depth_m"][0, 0].cpu().numpy()
             acc.add(pred, it.depth_m)
     model.train(was_training)
     return acc.summary()
@@ -218,20 +228,30 @@ class _Bar:
 
 
 def train_depth(cfg: TrainDepthConfig) -> Path:
-    """Train a depth network as ``cfg`` says; returns the path of the final checkpoint (last.pth)."""
+    """Train a depth network as ``cfg`` says; returns the path of the final checkpoint (last.pth).
+
+    Run by several processes (``nets.distributed.launch`` or torchrun), each is one rank of a DDP
+    run: every rank draws its share of each global batch from a DistributedSampler, the losses are
+    reduced over the whole batch (``compute_loss``), and rank 0 alone validates and writes the
+    checkpoints and logs. The sample order of a step depends only on the seed and the iteration,
+    so a resumed run continues where its checkpoint stopped, with any number of processes.
+    """
     import yaml
 
+    dist = context()
     torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+    local_batch = dist.local_batch(cfg.batch_size)
     out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+    if dist.is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "config.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
 
     start_it, best = 0, math.inf
     if cfg.resume:
         ckpt = read_checkpoint(cfg.resume)
         model, _, _ = model_from_checkpoint(ckpt, cfg.resume)
+        model = model.to(dist.device)
         opt, sched = build_optimizer(model, cfg)
         if ckpt.get("optimizer"):
             opt.load_state_dict(ckpt["optimizer"])
@@ -244,64 +264,105 @@ def train_depth(cfg: TrainDepthConfig) -> Path:
         model = build_depth_net(cfg.net, pretrained=True)
         if cfg.init_weights:
             model.load_state_dict(model_from_checkpoint(read_checkpoint(cfg.init_weights), cfg.init_weights)[0].state_dict())
+        model = model.to(dist.device)
         opt, sched = build_optimizer(model, cfg)
 
+    # Rank 0 first, so that the others read the sparse-depth cache it writes instead of racing it.
     with_nb = cfg.loss.photometric > 0
+    if not dist.is_main:
+        dist.barrier()
     train_samples = _load_samples(cfg.train, with_nb, out)
-    val_samples = _load_samples(cfg.val, False, out) if cfg.val else []
+    val_samples = _load_samples(cfg.val, False, out) if cfg.val and dist.is_main else []
+    if dist.is_main:
+        dist.barrier()
     if not train_samples:
         raise ConfigError("no training samples")
-    log.info("training %s on %d samples (%d validation), input %s", cfg.net.arch, len(train_samples), len(val_samples), cfg.predictor.input_hw)
+    log.info("training %s on %d samples (%d validation), input %s, %d process(es)", cfg.net.arch, len(train_samples),
+             len(val_samples), cfg.predictor.input_hw, dist.world_size)
 
     cached = None
     if cfg.cache_frozen_features and getattr(model, "n_frozen", 0) > 0:
         cached = _cache_frozen(model, train_samples, cfg, with_nb)
         log.info("cached frozen encoder features of %d items (sample x flip)", len(cached[0]))
+    n_items = len(cached[0]) if cached is not None else len(train_samples)
+    sampler = dist.sampler(n_items, cfg.seed)
+    ddp = dist.wrap(model)
 
-    logf = (out / "log.jsonl").open("a")
+    logf = (out / "log.jsonl").open("a") if dist.is_main else None
     t0 = time.perf_counter()
-    model.train()
-    bar = _Bar(cfg.progress, cfg.iterations, start_it)
+    ddp.train()
+    bar = _Bar(cfg.progress and dist.is_main, cfg.iterations, start_it)
     it, saved_it = start_it, -1
+    picks_of = _rank_stream(sampler, start_it * local_batch)
 
     def checkpoint(it: int, metrics: dict | None) -> Path:
-        epoch = it * cfg.batch_size // max(len(train_samples), 1)
+        epoch = it * cfg.batch_size // max(n_items, 1)
         return save_checkpoint(out / "last.pth", model, cfg.net, cfg.predictor, opt, sched, epoch, it,
                                cfg.model_dump(mode="json"), metrics)
 
     try:
         while it < cfg.iterations:
-            if cfg.time_limit_min and time.perf_counter() - t0 > 60.0 * cfg.time_limit_min:
+            if cfg.time_limit_min and _agreed(dist, time.perf_counter() - t0 > 60.0 * cfg.time_limit_min):
                 log.info("time limit of %.1f min reached at iteration %d", cfg.time_limit_min, it)
                 break
+            picks = [next(picks_of) for _ in range(local_batch)]
             if cached is None:
-                picks = rng.integers(0, len(train_samples), size=cfg.batch_size)
-                items = [make_item(train_samples[i], cfg.predictor.input_hw, cfg.augment, rng, with_nb) for i in picks]
-                loss, terms = compute_loss(model, items, cfg.loss)
+                # Each item's augmentation is seeded by its place in the epoch, whichever rank draws it.
+                items = [make_item(train_samples[i], cfg.predictor.input_hw, cfg.augment,
+                                   np.random.default_rng([cfg.seed, epoch, pos]), with_nb) for epoch, pos, i in picks]
+                loss, terms = compute_loss(ddp, items, cfg.loss, dist=dist)
             else:
-                picks = rng.integers(0, len(cached[0]), size=cfg.batch_size)
-                items = [cached[0][i] for i in picks]
-                frozen = {k: torch.cat([cached[1][i][k] for i in picks]) for k in cached[1][0]}
-                loss, terms = compute_loss(model, items, cfg.loss, frozen)
+                items = [cached[0][i] for _, _, i in picks]
+                frozen = {k: torch.cat([cached[1][i][k] for _, _, i in picks]) for k in cached[1][0]}
+                loss, terms = compute_loss(ddp, items, cfg.loss, frozen, dist=dist)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             sched.step()
             it += 1
-            bar.step(f"loss {float(loss.detach()):.3f}")
-            if it % cfg.log_every == 0:
-                logf.write(json.dumps({"iteration": it, "loss": float(loss.detach()), **terms, "lr": opt.param_groups[0]["lr"],
+            total = sum(terms.values())
+            bar.step(f"loss {total:.3f}")
+            if logf is not None and it % cfg.log_every == 0:
+                logf.write(json.dumps({"iteration": it, "loss": total, **terms, "lr": opt.param_groups[0]["lr"],
                                        "elapsed_s": round(time.perf_counter() - t0, 1)}) + "\n")
                 logf.flush()
             if it % cfg.val_every == 0:
-                best = _validate_and_save(model, val_samples, cfg, it, best, checkpoint, logf, t0)["best_rel"]
+                if dist.is_main:
+                    best = _validate_and_save(model, val_samples, cfg, it, best, checkpoint, logf, t0)["best_rel"]
                 saved_it = it
     finally:
         bar.close()
-        if saved_it != it:
+        if saved_it != it and dist.is_main:
             _validate_and_save(model, val_samples, cfg, it, best, checkpoint, logf, t0)
-        logf.close()
+        if logf is not None:
+            logf.close()
+    dist.barrier()
     return out / "last.pth"
+
+
+def _rank_stream(sampler, skip: int):
+    """This rank's endless sample stream: (epoch, position in the epoch's order, index), epoch after
+    epoch of ``sampler`` (a DistributedSampler: rank r holds positions r, r + W, ...), the first
+    ``skip`` left out (a resumed run continues the stream)."""
+    n = len(sampler)
+    epoch, offset = divmod(skip, n)
+    while True:
+        sampler.set_epoch(epoch)
+        for j, i in enumerate(sampler):
+            if j >= offset:
+                yield epoch, sampler.rank + j * sampler.num_replicas, int(i)
+        epoch, offset = epoch + 1, 0
+
+
+def _agreed(dist: DistContext, flag: bool) -> bool:
+    """``flag`` of rank 0 on every rank (a wall-time limit must stop all ranks at the same step)."""
+    if not dist.enabled:
+        return flag
+    import torch.distributed as tdist
+
+    t = torch.tensor([float(flag)], device=dist.device)
+    tdist.broadcast(t, src=0)
+    return bool(t.item())
 
 
 def _cache_frozen(model, samples: list[DepthSample], cfg: TrainDepthConfig, with_nb: bool):
@@ -315,7 +376,7 @@ def _cache_frozen(model, samples: list[DepthSample], cfg: TrainDepthConfig, with
         for f in flips:
             it = make_item(s, cfg.predictor.input_hw, plain, rng, with_nb, flip=f)
             items.append(it)
-            feats.append(model.frozen_features(_to_batch([it])["image"]))
+            feats.append(model.frozen_features(_to_batch([it])["image"].to(next(model.parameters()).device)))
     return items, feats
 
 

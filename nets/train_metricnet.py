@@ -31,6 +31,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
+from nets.distributed import DistContext, context
 from nets.eval_loops import average_precision, candidate_mask, load_loop_dataset
 from nets.metricnet import MetricNet, describe_features, parse_variant
 from nets.place_db import MetricNetModelConfig, images_to_tensor
@@ -222,11 +223,13 @@ def _freeze_bn(module: nn.Module) -> None:
 class _PairTrainer:
     """Scores pairs of cached images through the trainable suffix of the trunk."""
 
-    def __init__(self, model: MetricNet, start: int, images: torch.Tensor, device: str):
+    def __init__(self, model: MetricNet, start: int, images: torch.Tensor, device: str | torch.device,
+                 dist: DistContext | None = None):
         self.model = model.eval()
         self.start = start
         self.prefix = model.trunk[:start]
         self.suffix = model.trunk[start:]
+        self.dist = dist or DistContext()
         for p in self.prefix.parameters():
             p.requires_grad_(False)
         self.device = device
@@ -235,11 +238,16 @@ class _PairTrainer:
             x = (images - model.mean.cpu()) / model.std.cpu()
             chunks = [self.prefix.to(device)(x[s : s + 32].to(device)).cpu() for s in range(0, len(x), 32)]
         self.cache = torch.cat(chunks)
+        # Training goes through DDP when distributed (its BatchNorm is frozen: no buffers to copy);
+        # evaluation through the plain suffix, which every rank runs alike.
+        self.train_suffix = self.dist.wrap(self.suffix, sync_buffers=False) if any(
+            p.requires_grad for p in self.suffix.parameters()) else self.suffix
 
-    def scores(self, pairs: torch.Tensor) -> torch.Tensor:
-        """pairs: (B, 2) int64 image indices -> (B,) scores with gradients through the suffix."""
+    def scores(self, pairs: torch.Tensor, train: bool = False) -> torch.Tensor:
+        """pairs: (B, 2) int64 image indices -> (B,) scores with gradients through the suffix
+        (``train``: through the DDP-wrapped suffix)."""
         uniq, inv = torch.unique(pairs.flatten(), return_inverse=True)
-        F = self.suffix(self.cache[uniq].to(self.device))
+        F = (self.train_suffix if train else self.suffix)(self.cache[uniq].to(self.device))
         desc = describe_features(F, self.model.variant, self.model.grid)
         inv = inv.view(-1, 2).to(self.device)
         return self.model.score(desc[inv[:, 0]], desc[inv[:, 1]])
@@ -258,9 +266,9 @@ def _validate(trainer: _PairTrainer, pairs: torch.Tensor, labels: np.ndarray) ->
     return average_precision(s, labels > 0.5), float(bce_loss(torch.from_numpy(s), torch.from_numpy(labels.astype(np.float32))))
 
 
-def bce_loss(scores: torch.Tensor, labels: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
-    """Mean binary cross-entropy of scores (B,) in [0, 1] against labels (B,) in {0, 1}."""
-    return nn.functional.binary_cross_entropy(scores.clamp(eps, 1 - eps), labels)
+def bce_loss(scores: torch.Tensor, labels: torch.Tensor, eps: float = 1e-6, reduction: str = "mean") -> torch.Tensor:
+    """Binary cross-entropy of scores (B,) in [0, 1] against labels (B,) in {0, 1}: their mean (or sum)."""
+    return nn.functional.binary_cross_entropy(scores.clamp(eps, 1 - eps), labels, reduction=reduction)
 
 
 def build_training(cfg: MetricNetTrainConfig) -> tuple[MetricNet, torch.optim.Optimizer, torch.optim.lr_scheduler.StepLR]:
@@ -294,13 +302,22 @@ def train_metricnet(cfg: MetricNetTrainConfig, progress: bool = True) -> Path:
     """Train MetricNet as configured; returns the path of the best checkpoint (``best.pt``).
 
     progress: show a rich progress bar (epochs and steps) on the console.
+
+    Run by several processes (``nets.distributed.launch`` or torchrun), each rank takes its share
+    of every global batch of ``batch_size`` pairs from a DistributedSampler, the BCE is the mean
+    over the whole batch (``DistContext.global_mean``) and DDP sums the gradients; every rank
+    validates alike (so early stopping stops them together) and rank 0 alone writes.
     """
+    dist = context()
+    local_batch = dist.local_batch(cfg.batch_size)
     if cfg.num_threads:
         torch.set_num_threads(cfg.num_threads)
     rng = np.random.default_rng(cfg.seed)
     out_dir = Path(cfg.out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / "config.json").write_text(cfg.model_dump_json(indent=2))
+    if dist.is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "config.json").write_text(cfg.model_dump_json(indent=2))
+    device = dist.device if dist.enabled else torch.device(cfg.device)
 
     # Images of every source in one table; pair indices are offset into it.
     rgbs: list[np.ndarray] = []
@@ -323,7 +340,7 @@ def train_metricnet(cfg: MetricNetTrainConfig, progress: bool = True) -> Path:
     logger.info("%d images, %d train pairs (%d same), %d val pairs (%d same)", len(rgbs), len(train_pairs), int(train_labels.sum()), len(val_pairs), int(val_labels.sum()))
 
     model, opt, sched = build_training(cfg)
-    model.to(cfg.device)
+    model.to(device)
     start_epoch, best_ap, best_loss, history, bad_epochs = 0, -1.0, math.inf, [], 0
     if cfg.resume:
         ckpt = torch.load(cfg.resume, map_location="cpu", weights_only=True)
@@ -340,7 +357,7 @@ def train_metricnet(cfg: MetricNetTrainConfig, progress: bool = True) -> Path:
         logger.info("resumed from %s at epoch %d (best val AP %.4f)", cfg.resume, start_epoch, best_ap)
 
     images = images_to_tensor(rgbs, cfg.input_hw)
-    trainer = _PairTrainer(model, split_trunk(model.trunk, cfg.trainable_blocks), images, cfg.device)
+    trainer = _PairTrainer(model, split_trunk(model.trunk, cfg.trainable_blocks), images, device, dist)
     tp = torch.from_numpy(train_pairs)
     ty = torch.from_numpy(train_labels)
     vp = torch.from_numpy(val_pairs if has_val else train_pairs)
@@ -350,27 +367,30 @@ def train_metricnet(cfg: MetricNetTrainConfig, progress: bool = True) -> Path:
         ap0, loss0 = _validate(trainer, vp, vy)
         history.append({"epoch": -1, "train_loss": float("nan"), "val_ap": ap0, "val_loss": loss0, "lr": cfg.lr, "seconds": 0.0})
         best_ap, best_loss = ap0, loss0
-        torch.save(_checkpoint(model, opt, sched, -1, cfg, best_ap, 0, history), out_dir / "best.pt")
+        if dist.is_main:
+            torch.save(_checkpoint(model, opt, sched, -1, cfg, best_ap, 0, history), out_dir / "best.pt")
         logger.info("before training: val AP %.4f", ap0)
 
-    steps = math.ceil(len(tp) / cfg.batch_size)
-    bar = _progress(progress)
+    sampler = dist.sampler(len(tp), cfg.seed)
+    steps = math.ceil(len(sampler) / local_batch)
+    bar = _progress(progress and dist.is_main)
     with bar:
         task = bar.add_task("train metricnet", total=(cfg.epochs - start_epoch) * steps)
         for epoch in range(start_epoch, cfg.epochs):
             t0 = time.perf_counter()
             trainer.suffix.train()
             _freeze_bn(trainer.suffix)
-            g = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
-            order = torch.randperm(len(tp), generator=g)
+            sampler.set_epoch(epoch)
+            order = torch.tensor(list(sampler), dtype=torch.int64)
             losses = []
-            for s in range(0, len(tp), cfg.batch_size):
-                b = order[s : s + cfg.batch_size]
-                loss = bce_loss(trainer.scores(tp[b]), ty[b].to(cfg.device))
+            for s in range(0, len(order), local_batch):
+                b = order[s : s + local_batch]
+                s_b, y_b = trainer.scores(tp[b], train=True), ty[b].to(device)
+                loss = dist.global_mean(bce_loss(s_b, y_b, reduction="sum"), len(b))
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
-                losses.append(loss.item())
+                losses.append(dist.mean_over_ranks({"loss": loss.item()})["loss"])
                 bar.update(task, advance=1, description=f"epoch {epoch + 1}/{cfg.epochs} loss {np.mean(losses):.4f}")
             sched.step()
             ap, val_loss = _validate(trainer, vp, vy)
@@ -384,14 +404,17 @@ def train_metricnet(cfg: MetricNetTrainConfig, progress: bool = True) -> Path:
                 best_ap, best_loss, bad_epochs = ap, val_loss, 0
             else:
                 bad_epochs += 1
-            ckpt = _checkpoint(model, opt, sched, epoch, cfg, best_ap, bad_epochs, history)
-            torch.save(ckpt, out_dir / "last.pt")
-            if improved:
-                torch.save(ckpt, out_dir / "best.pt")
+            if dist.is_main:
+                ckpt = _checkpoint(model, opt, sched, epoch, cfg, best_ap, bad_epochs, history)
+                torch.save(ckpt, out_dir / "last.pt")
+                if improved:
+                    torch.save(ckpt, out_dir / "best.pt")
             if bad_epochs >= cfg.patience:
                 logger.info("early stop at epoch %d: no better val AP for %d epochs", epoch, cfg.patience)
                 break
-    (out_dir / "history.json").write_text(json.dumps(history, indent=2))
+    if dist.is_main:
+        (out_dir / "history.json").write_text(json.dumps(history, indent=2))
+    dist.barrier()
     return out_dir / "best.pt"
 
 
