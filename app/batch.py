@@ -343,7 +343,7 @@ def run_batch(tasks: list[RunTask], out_dir: str | Path, address: str | None = N
 
     address: a running Ray cluster (``ray start --head`` prints it; ``auto`` finds a local one);
     None starts a local Ray for this batch with ``workers`` CPUs (default: all of them) and stops
-    it at the end. A run that fails is recorded; a Ray worker that dies (killed, out of memory)
+    it at the end; a process already connected to Ray (``ray.init`` done) uses that one. A run that fails is recorded; a Ray worker that dies (killed, out of memory)
     is recorded as that run's error too.
     """
     import ray
@@ -355,7 +355,7 @@ def run_batch(tasks: list[RunTask], out_dir: str | Path, address: str | None = N
     t0 = time.perf_counter()
     records: dict[str, dict] = {}
     started_ray = False
-    if todo:
+    if todo and not ray.is_initialized():  # (a process that already joined a Ray uses it)
         if address is None:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
             started_ray = True
