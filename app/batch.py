@@ -47,6 +47,7 @@ import io
 import json
 import logging
 import os
+import signal
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -361,6 +362,7 @@ def run_batch(tasks: list[RunTask], out_dir: str | Path, address: str | None = N
             started_ray = True
         else:
             ray.init(address=address, log_to_driver=False, configure_logging=False)
+    old_term = _sigterm_as_interrupt()
     try:
         remote = ray.remote(execute_run)
         pending = {remote.options(num_cpus=t.num_cpus, num_gpus=t.num_gpus, max_retries=0).remote(t): t for t in todo}
@@ -380,9 +382,25 @@ def run_batch(tasks: list[RunTask], out_dir: str | Path, address: str | None = N
     finally:
         if started_ray:
             ray.shutdown()
-    csv_p, md_p, plot_p = write_report(out)
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+        csv_p, md_p, plot_p = write_report(out)  # also after Ctrl-C: the runs in flight read "killed"
     all_records = [records.get(t.run_id) or _read_json(out / "runs" / t.run_id / RUN_RECORD) or {"run_id": t.run_id} for t in tasks]
     return BatchResult(all_records, skipped, time.perf_counter() - t0, csv_p, md_p, plot_p)
+
+
+def _sigterm_as_interrupt():
+    """SIGTERM stops the batch as Ctrl-C does (Ray shut down, the runs in flight end as killed and
+    run again on resume); returns the previous handler (None outside the main thread)."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def stop(signum, frame):
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, stop)
 
 
 class _BatchBar:

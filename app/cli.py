@@ -225,7 +225,12 @@ def batch(
     if out_dir is not None:
         s = s.model_copy(update={"out_dir": str(out_dir)})
     tasks = expand(s, spec)
-    res = run_batch(tasks, s.out_dir, address=address, workers=workers, progress=progress)
+    try:
+        res = run_batch(tasks, s.out_dir, address=address, workers=workers, progress=progress)
+    except KeyboardInterrupt:
+        typer.echo(f"semslam: batch interrupted; what finished is in {s.out_dir} (table.md); "
+                   f"run the same command again to run the rest", err=True)
+        raise typer.Exit(130) from None
     typer.echo(Path(res.table_md).read_text().rstrip())
     n_bad = len(res.not_finished)
     typer.echo(f"{len(tasks)} runs ({len(res.skipped)} already finished, skipped) in {res.wall_s:.1f} s; "
