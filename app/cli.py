@@ -488,12 +488,15 @@ _NPROC_OPT = typer.Option(1, "--nproc", min=1, help="Data-parallel processes on 
 def train_metricnet_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE."),
                         nproc: int = _NPROC_OPT) -> None:
     """MetricNet (seed 001) on place pairs from posed sequences or a loop ground-truth matrix."""
+    import os
+
     from nets.distributed import launch
     from nets.train_metricnet import MetricNetTrainConfig, train_metricnet
 
     cfg = _train_config(MetricNetTrainConfig, config, set_)
     launch(train_metricnet, cfg, nproc)
-    typer.echo(str(Path(cfg.out_dir) / "best.pt"))
+    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank gets here; one says it
+        typer.echo(str(Path(cfg.out_dir) / "best.pt"))
 
 
 @train_app.command("detector")
@@ -508,12 +511,15 @@ def train_detector_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = t
 def train_depth_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE."),
                     nproc: int = _NPROC_OPT) -> None:
     """The depth network (FCN-8s or the MobileNetV2 variant), supervised or self-supervised."""
+    import os
+
     from nets.distributed import launch
     from nets.train_depth import TrainDepthConfig, train_depth
 
     cfg = _train_config(TrainDepthConfig, config, set_)
     launch(train_depth, cfg, nproc)
-    typer.echo(str(Path(cfg.out_dir) / "last.pth"))
+    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank gets here; one says it
+        typer.echo(str(Path(cfg.out_dir) / "last.pth"))
 
 
 @app.command("eval-loops")
