@@ -191,14 +191,19 @@ def expand(spec: BatchSpec, source: str | Path = "spec") -> list[RunTask]:
 
     Every run's configuration is validated here (``app.config.load_config``), so a wrong key or a
     missing preset stops the batch before anything runs; a missing dataset does not (that run
-    fails alone, recorded). Duplicate run ids are an error.
+    fails alone, recorded). Duplicate run ids are an error. Relative paths (dataset, preset,
+    depth weights, out_dir) are made absolute here, from the folder the batch is started in, so
+    that a Ray worker anywhere reads the same files.
     """
     from app.config import load_config
 
-    out_root = Path(spec.out_dir)
+    def absolute(p: str | None) -> str | None:
+        return None if p is None else os.path.abspath(os.path.expanduser(p))
+
+    out_root = Path(absolute(spec.out_dir))
     tasks: list[RunTask] = []
     for k, e in enumerate(spec.runs):
-        base: dict = {"dataset": {"loader": e.loader, "path": e.path}}
+        base: dict = {"dataset": {"loader": e.loader, "path": absolute(e.path)}}
         if e.sequence is not None:
             base["dataset"]["sequence"] = e.sequence
         if e.options:
@@ -208,7 +213,7 @@ def expand(spec: BatchSpec, source: str | Path = "spec") -> list[RunTask]:
         if e.n_frames is not None:
             base["dataset"]["n_frames"] = e.n_frames
         if e.depth is not None or e.depth_weights is not None:
-            base["slam"] = {"depth": {k2: v for k2, v in (("source", e.depth), ("weights", e.depth_weights)) if v is not None}}
+            base["slam"] = {"depth": {k2: v for k2, v in (("source", e.depth), ("weights", absolute(e.depth_weights))) if v is not None}}
         res = e.resources or spec.resources
         repeats = e.repeats or spec.repeats
         seq = e.sequence or (Path(e.path).name if e.path else None)
@@ -222,11 +227,11 @@ def expand(spec: BatchSpec, source: str | Path = "spec") -> list[RunTask]:
                 if e.config is not None and not Path(e.config).is_file():
                     raise ConfigError(f"{source}: {where}: config {e.config}: file not found")
                 try:
-                    load_config(e.config, over)
+                    load_config(absolute(e.config), over)
                 except ConfigError as err:
                     raise ConfigError(f"{source}: {where}: {err}") from None
                 tasks.append(RunTask(run_id, e.name, variant, r, sequence_label,
-                                     e.name + (f"/{variant}" if variant else ""), e.config, over,
+                                     e.name + (f"/{variant}" if variant else ""), absolute(e.config), over,
                                      res.num_cpus, res.num_gpus, e.model_dump(exclude_defaults=True)))
     seen: set[str] = set()
     for t in tasks:
