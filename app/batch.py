@@ -289,10 +289,10 @@ def execute_run(task: RunTask) -> dict:
     threads = max(1, int(task.num_cpus))
     _set_threads(threads)
     run_root = Path(task.overrides["output"]["out_dir"])
-    t0 = time.time()
+    t0, cpu0 = time.time(), time.process_time()
     record = {**{k: v for k, v in asdict(task).items() if k != "overrides"}, "status": "running", "error": None,
               "results": None, "host": os.uname().nodename, "pid": os.getpid(), "threads": threads,
-              "started": dt.datetime.now().astimezone().isoformat(timespec="seconds"), "wall_s": None}
+              "started": dt.datetime.now().astimezone().isoformat(timespec="seconds"), "wall_s": None, "cpu_s": None}
     _write_record(run_root, record)
     try:
         cfg = load_config(task.config_path, _merge(task.overrides, {"torch_threads": threads}))
@@ -302,6 +302,7 @@ def execute_run(task: RunTask) -> dict:
         made = _newest_results(run_root, t0)
         record.update(status="crashed" if made else "error", error=_error_line(e), results=str(made) if made else None)
     record["wall_s"] = round(time.time() - t0, 3)
+    record["cpu_s"] = round(time.process_time() - cpu0, 3)
     _write_record(run_root, record)
     return record
 
@@ -446,10 +447,11 @@ class _BatchBar:
 TABLE_COLUMNS = ("run_id", "sequence", "config", "repeat", "status", "frames", "ate_se3_m", "ate_sim3_m", "sim3_scale",
                  "rpe_trans_m", "rpe_rot_deg", "t_rel_percent", "r_rel_deg_per_100m", "t_rel_short_percent", "fps",
                  "lost_frames", "frames_before_init", "keyframes", "loops_accepted", "loops_rejected", "objects",
-                 "wall_s", "results", "error")
+                 "wall_s", "cpu_s", "results", "error")
 """One row per run. ATE: RMSE after SE(3) / Sim(3) alignment (metres); RPE: RMSE over one frame;
 t_rel / r_rel: the KITTI devkit's drift over 100-800 m segments (None on shorter runs), t_rel_short
-over 10-50 m; fps, lost frames, keyframes, loops and objects as ``metrics.json`` has them."""
+over 10-50 m; fps, lost frames, keyframes, loops and objects as ``metrics.json`` has them; wall_s
+and cpu_s: the run's wall time and the CPU time of its process (every thread) inside its task."""
 
 
 def _get(d: dict | None, *keys):
@@ -495,7 +497,7 @@ def collect_rows(batch_dir: str | Path) -> list[dict]:
             "fps": _get(m, "fps"), "lost_frames": _get(m, "lost_frames"), "frames_before_init": _get(m, "frames_before_init"),
             "keyframes": _get(m, "keyframes"), "loops_accepted": _get(m, "loops", "loops_accepted"),
             "loops_rejected": _get(m, "loops", "loops_rejected"), "objects": _get(m, "semantic", "objects"),
-            "wall_s": rec.get("wall_s"), "results": rec.get("results"), "error": rec.get("error") or _get(m, "error"),
+            "wall_s": rec.get("wall_s"), "cpu_s": rec.get("cpu_s"), "results": rec.get("results"), "error": rec.get("error") or _get(m, "error"),
         })
     return rows
 

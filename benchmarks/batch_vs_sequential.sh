@@ -28,4 +28,7 @@ for k in sorted(seq):
     print(f"{k:24s} ATE SE(3) {seq[k]['ate_se3_m'][:8]:>8s} / {par[k]['ate_se3_m'][:8]:>8s}  fps {float(seq[k]['fps']):.2f} / {float(par[k]['fps']):.2f}  "
           + ("same metrics" if not diff else f"DIFFER: {diff}"))
 print(f"{same} of {len(seq)} runs with identical metrics (sequential / batch)")
+for m, t in (("sequential", seq), ("batch", par)):
+    print(f"{m}: sum of run wall times {sum(float(r['wall_s']) for r in t.values()):.1f} s, "
+          f"sum of run CPU times {sum(float(r['cpu_s']) for r in t.values()):.1f} s")
 PY

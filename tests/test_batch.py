@@ -79,7 +79,7 @@ def test_batch_on_ray_records_a_failure_finishes_the_rest_and_resumes(tmp_path, 
     by_id = {r["run_id"]: r for r in res.records}
     assert by_id["syn-n0"]["status"] == by_id["syn-n8"]["status"] == "finished"
     assert by_id["bad"]["status"] == "error" and "no_kitti: no such folder" in by_id["bad"]["error"]
-    assert "\n" not in by_id["bad"]["error"] and by_id["syn-n0"]["threads"] == 1
+    assert "\n" not in by_id["bad"]["error"] and by_id["syn-n0"]["threads"] == 1 and by_id["syn-n0"]["cpu_s"] > 0
     # Each run's own results folder, as semslam run writes it, with the metrics the table reads.
     m = json.loads((Path(by_id["syn-n0"]["results"]) / "metrics.json").read_text())
     assert m["status"] == "finished" and m["frames"] == 12
