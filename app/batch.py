@@ -32,7 +32,8 @@ Runs are ``entries x variants x repeats``; each has an id (``<name>[-<variant>][
 writes ``<out_dir>/runs/<id>/`` holding ``batch_run.json`` (the run's spec, status, one-line error,
 wall time, results folder; written when it starts and when it ends) and the usual results folder
 ``<dataset>-<sequence>/<timestamp>/`` of ``semslam run``. A run whose ``batch_run.json`` and results
-say ``finished`` is skipped when the batch is run again (resume); any other is run again. A run
+say ``finished`` is skipped when the batch is run again (resume), unless its overrides or preset
+changed since (``RunTask.fingerprint``); any other is run again. A run
 that fails (bad path, tracking failure, crash) is recorded with its one-line error and the batch
 goes on. The table (``table.csv``, ``table.md``) and the plot (``comparison.png``) are rebuilt
 from the folders after every run, so a batch killed half-way leaves them readable, and
@@ -146,6 +147,16 @@ class RunTask:
     num_gpus: float = 0.0
     spec: dict = field(default_factory=dict)
     """The entry as written in the spec, recorded in batch_run.json."""
+
+    @property
+    def fingerprint(self) -> str:
+        """sha1 of what decides the run's result: its overrides and its preset's text. A finished run
+        is skipped on re-run only when its recorded fingerprint is this one (a changed spec runs again)."""
+        import hashlib
+
+        preset = Path(self.config_path).read_text() if self.config_path and Path(self.config_path).is_file() else None
+        key = json.dumps({"config": self.config_path, "preset": preset, "overrides": self.overrides}, sort_keys=True, default=str)
+        return hashlib.sha1(key.encode()).hexdigest()
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -290,7 +301,8 @@ def execute_run(task: RunTask) -> dict:
     _set_threads(threads)
     run_root = Path(task.overrides["output"]["out_dir"])
     t0, cpu0 = time.time(), time.process_time()
-    record = {**{k: v for k, v in asdict(task).items() if k != "overrides"}, "status": "running", "error": None,
+    record = {**{k: v for k, v in asdict(task).items() if k != "overrides"}, "fingerprint": task.fingerprint,
+              "status": "running", "error": None,
               "results": None, "host": os.uname().nodename, "pid": os.getpid(), "threads": threads,
               "started": dt.datetime.now().astimezone().isoformat(timespec="seconds"), "wall_s": None, "cpu_s": None}
     _write_record(run_root, record)
@@ -309,12 +321,13 @@ def execute_run(task: RunTask) -> dict:
 
 # ---------------------------------------------------------------- the batch (driver)
 
-def is_done(out_dir: str | Path, run_id: str) -> bool:
-    """True when ``runs/<run_id>`` holds a finished run (its record and its metrics.json say so)."""
+def is_done(out_dir: str | Path, task: RunTask) -> bool:
+    """True when ``runs/<id>`` holds a finished run of this very task (its record and its
+    metrics.json say finished, and the record's fingerprint is the task's)."""
     from app.results import read_status
 
-    rec = _read_json(Path(out_dir) / "runs" / run_id / RUN_RECORD)
-    if not rec or rec.get("status") != "finished" or not rec.get("results"):
+    rec = _read_json(Path(out_dir) / "runs" / task.run_id / RUN_RECORD)
+    if not rec or rec.get("status") != "finished" or not rec.get("results") or rec.get("fingerprint") != task.fingerprint:
         return False
     m = read_status(rec["results"])
     return bool(m) and m.get("status") == "finished"
@@ -357,7 +370,7 @@ def run_batch(tasks: list[RunTask], out_dir: str | Path, address: str | None = N
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    skipped = [t.run_id for t in tasks if is_done(out, t.run_id)]
+    skipped = [t.run_id for t in tasks if is_done(out, t)]
     todo = [t for t in tasks if t.run_id not in set(skipped)]
     t0 = time.perf_counter()
     records: dict[str, dict] = {}

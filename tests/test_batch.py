@@ -97,7 +97,9 @@ def test_batch_on_ray_records_a_failure_finishes_the_rest_and_resumes(tmp_path, 
     rec["status"] = "running"
     rec_p.write_text(json.dumps(rec))
     first_n0 = by_id["syn-n0"]["results"]
-    assert is_done(spec.out_dir, "syn-n0") and not is_done(spec.out_dir, "syn-n8")
+    assert is_done(spec.out_dir, tasks[0]) and not is_done(spec.out_dir, tasks[1])
+    changed = expand(load_spec(_spec(tmp_path, [{**SYN, "n_frames": 11}, bad])))[0]
+    assert changed.run_id == "syn-n0" and not is_done(spec.out_dir, changed)  # a changed spec runs again
     again = run_batch(tasks, spec.out_dir, progress=False)
     assert again.skipped == ["syn-n0"]
     by_id2 = {r["run_id"]: r for r in again.records}
