@@ -482,7 +482,7 @@ def collect_rows(batch_dir: str | Path) -> list[dict]:
     A folder without batch records (plain ``semslam run`` results) gives one row per results
     folder, its sequence the ``<dataset>-<sequence>`` folder and its config the run's timestamp.
     """
-    from app.results import read_status
+    from app.results import _pid_alive, read_status
 
     root = Path(batch_dir)
     records = sorted(root.glob(f"runs/*/{RUN_RECORD}"))
@@ -499,6 +499,9 @@ def collect_rows(batch_dir: str | Path) -> list[dict]:
         status = rec.get("status", "?")
         if m and status in ("running", "?", None) or (m and m.get("status") == "killed"):
             status = m["status"]  # a run stopped from outside: its metrics.json knows best
+        if status == "running" and rec.get("host") == os.uname().nodename and isinstance(rec.get("pid"), int) \
+                and not _pid_alive(rec["pid"]):
+            status = "killed"  # stopped before its results folder existed
         rows.append({
             "run_id": rec.get("run_id"), "sequence": rec.get("sequence_label"), "config": rec.get("config_label"),
             "repeat": rec.get("repeat"), "status": status, "frames": _get(m, "frames"),
