@@ -154,7 +154,7 @@ def _entry(local_rank: int, fn: Callable, cfg: Any, nproc: int, port: int, error
     try:
         fn(cfg)
     except SemslamError as e:  # the parent reports it as one line
-        errors.put(f"{type(e).__name__}: {' '.join(str(e).split())}")
+        errors.put(' '.join(str(e).split()))
         raise
     finally:
         shutdown()
