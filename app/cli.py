@@ -212,6 +212,49 @@ def demo(
     _run_with_viewer(cfg, progress, viz, rrd, serve)
 
 
+@app.command()
+def batch(
+    spec: Optional[Path] = typer.Argument(None, help="Batch spec YAML (the matrix of runs; see app/batch.py)."),
+    address: Optional[str] = typer.Option(None, "--address", help="A running Ray cluster (ray start --head prints it; 'auto': the local one). Default: start Ray on this machine."),
+    workers: Optional[int] = typer.Option(None, "--workers", "-j", min=1, help="CPUs of the local Ray (runs at once = CPUs / each run's num_cpus). Default: all."),
+    out_dir: Optional[Path] = typer.Option(None, "--out-dir", "-o", help="Batch folder (overrides the spec's out_dir)."),
+    report: Optional[Path] = typer.Option(None, "--report", help="Only rebuild table.csv, table.md and comparison.png of this batch folder."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show a progress bar over the batch."),
+) -> None:
+    """Run a matrix of runs as Ray tasks (finished runs are skipped on re-run); one table and one plot."""
+    from app.batch import expand, load_spec, run_batch, write_report
+    from slam.errors import ConfigError, SemslamError
+
+    if report is not None:
+        if spec is not None:
+            raise ConfigError("--report DIR rebuilds a batch folder's report: give no SPEC with it")
+        if not report.is_dir():
+            raise ConfigError(f"--report {report}: no such folder; expected a batch folder (with runs/) or results folders")
+        paths = write_report(report)
+        typer.echo("\n".join(str(p) for p in paths if p is not None))
+        return
+    if spec is None:
+        raise ConfigError("semslam batch needs SPEC.yaml (or --report DIR)")
+    s = load_spec(spec)
+    if out_dir is not None:
+        s = s.model_copy(update={"out_dir": str(out_dir)})
+    tasks = expand(s, spec)
+    try:
+        res = run_batch(tasks, s.out_dir, address=address, workers=workers, progress=progress)
+    except KeyboardInterrupt:
+        typer.echo(f"semslam: batch interrupted; what finished is in {s.out_dir} (table.md); "
+                   f"run the same command again to run the rest", err=True)
+        raise typer.Exit(130) from None
+    typer.echo(Path(res.table_md).read_text().rstrip())
+    n_bad = len(res.not_finished)
+    typer.echo(f"{len(tasks)} runs ({len(res.skipped)} already finished, skipped) in {res.wall_s:.1f} s; "
+               f"table: {res.table_csv}, {res.table_md}" + (f"; plot: {res.plot}" if res.plot else ""))
+    if n_bad:
+        first = next(r for r in res.not_finished)
+        raise SemslamError(f"{n_bad} of {len(tasks)} runs did not finish (first: {first.get('run_id')}: "
+                           f"{first.get('status')}: {first.get('error')}); see {res.table_md}")
+
+
 class TrajFormat(str, Enum):
     auto = "auto"
     tum = "tum"
@@ -498,12 +541,23 @@ def _train_config(cls, config: Optional[Path], sets: list[str]):
 _CONFIG_OPT = typer.Option(None, "--config", "-c", help="YAML training config.")
 
 
+_NPROC_OPT = typer.Option(1, "--nproc", min=1, help="Data-parallel processes on this machine (DDP: gloo on CPU, NCCL with one GPU each); "
+                                                   "batch_size stays the global batch. Under torchrun leave it at 1.")
+
+
 @train_app.command("metricnet")
-def train_metricnet_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE.")) -> None:
+def train_metricnet_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE."),
+                        nproc: int = _NPROC_OPT) -> None:
     """MetricNet (seed 001) on place pairs from posed sequences or a loop ground-truth matrix."""
+    import os
+
+    from nets.distributed import launch
     from nets.train_metricnet import MetricNetTrainConfig, train_metricnet
 
-    typer.echo(str(train_metricnet(_train_config(MetricNetTrainConfig, config, set_))))
+    cfg = _train_config(MetricNetTrainConfig, config, set_)
+    launch(train_metricnet, cfg, nproc)
+    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank gets here; one says it
+        typer.echo(str(Path(cfg.out_dir) / "best.pt"))
 
 
 @train_app.command("detector")
@@ -515,11 +569,18 @@ def train_detector_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = t
 
 
 @train_app.command("depth")
-def train_depth_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE.")) -> None:
+def train_depth_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE."),
+                    nproc: int = _NPROC_OPT) -> None:
     """The depth network (FCN-8s or the MobileNetV2 variant), supervised or self-supervised."""
+    import os
+
+    from nets.distributed import launch
     from nets.train_depth import TrainDepthConfig, train_depth
 
-    typer.echo(str(train_depth(_train_config(TrainDepthConfig, config, set_))))
+    cfg = _train_config(TrainDepthConfig, config, set_)
+    launch(train_depth, cfg, nproc)
+    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank gets here; one says it
+        typer.echo(str(Path(cfg.out_dir) / "last.pth"))
 
 
 @app.command("eval-loops")
