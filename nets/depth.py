@@ -12,6 +12,9 @@ model without any other file)::
     epoch, iteration  int                   config   the TrainDepthConfig of the run (dict) or None
     metrics       last validation figures (dict) or None
 
+``pack_checkpoint`` strips the optimiser and stores the weights as float16 (the shipped
+``weights/depth_mobilenet_kitti.pth``); loading casts them back to float32.
+
 ``load_depth_predictor(path)`` rebuilds the right network from it (or opens an exported ``.onnx``)
 and wraps it in ``DepthNetPredictor``: rgb (H, W, 3) uint8 -> depth_m (H, W) float32 metres.
 """
@@ -177,10 +180,28 @@ def model_from_checkpoint(ckpt: dict, source: str = "checkpoint") -> tuple[nn.Mo
         raise DepthError(f"{source}: the checkpoint's architecture config is unreadable ({str(e).splitlines()[0]})") from None
     model = build_depth_net(net_cfg, pretrained=False)
     try:
-        model.load_state_dict(ckpt["model"])
+        # A packed checkpoint (``pack_checkpoint``) stores float16: the network always runs in float32.
+        state = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in ckpt["model"].items()}
+        model.load_state_dict(state)
     except (KeyError, RuntimeError) as e:
         raise DepthError(f"{source}: weights do not fit the stored {net_cfg.arch} architecture ({str(e).splitlines()[0][:160]})") from None
     return model.eval(), net_cfg, pred_cfg
+
+
+def pack_checkpoint(src: str | Path, dst: str | Path, half: bool = True) -> Path:
+    """Write the model of checkpoint ``src`` to ``dst`` without optimiser state, floating-point
+    tensors as float16 when ``half`` (the shipped default network: half the size; loading casts
+    back to float32). Architecture, predictor, training config and metrics are kept. Returns ``dst``."""
+    ckpt = read_checkpoint(src)
+    model_from_checkpoint(ckpt, str(src))  # refuse to pack what would not load
+    state = {k: v.half() if half and v.is_floating_point() else v for k, v in ckpt["model"].items()}
+    packed = {**ckpt, "model": state, "optimizer": None, "lr_scheduler": None}
+    dst = Path(dst)
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dst.with_suffix(dst.suffix + ".tmp")
+    torch.save(packed, tmp)
+    tmp.replace(dst)
+    return dst
 
 
 # ----------------------------------------------------------------------------------------------
@@ -214,7 +235,9 @@ class DepthNetPredictor:
 
     ``predict(rgb)``: rgb (H, W, 3) uint8 -> depth_m (H, W) float32 metres at the input resolution.
     ``predict_with_confidence(rgb)`` also returns confidence (H, W) float32 in (0, 1), or None when
-    the network has no confidence head. ``last_ms`` is the wall time of the last call.
+    the network has no confidence head. ``last_ms`` is the wall time of the last call, ``last_cpu_ms``
+    the calling thread's CPU time (``time.thread_time``: all of it with ``num_threads=1``; unlike wall
+    time it does not grow with other processes' load); ``cost_summary()`` their medians over all calls.
     """
 
     def __init__(self, model: nn.Module, input_hw: tuple[int, int] = (228, 304), num_threads: int = 2,
@@ -223,10 +246,18 @@ class DepthNetPredictor:
         self.input_hw = (int(input_hw[0]), int(input_hw[1]))
         self.num_threads = num_threads
         self.net_cfg = net_cfg
-        self.last_ms = 0.0
+        self.last_ms = self.last_cpu_ms = 0.0
+        self._costs: list[tuple[float, float]] = []
+
+    def cost_summary(self) -> dict:
+        """``calls``, median ``ms`` (wall) and ``cpu_ms`` (thread CPU) per call, ``input_hw``, ``num_threads``."""
+        c = np.array(self._costs).reshape(-1, 2)
+        med = np.median(c, axis=0) if len(c) else (float("nan"),) * 2
+        return {"calls": len(c), "ms_median": round(float(med[0]), 2), "cpu_ms_median": round(float(med[1]), 2),
+                "input_hw": list(self.input_hw), "num_threads": self.num_threads}
 
     def predict_with_confidence(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         if torch.get_num_threads() != self.num_threads:
             torch.set_num_threads(self.num_threads)
         x = torch.from_numpy(preprocess(rgb, self.input_hw))
@@ -236,6 +267,8 @@ class DepthNetPredictor:
         depth = _resize_back(out["depth_m"][0, 0].numpy(), hw)
         conf = _resize_back(out["confidence"][0, 0].numpy(), hw) if "confidence" in out else None
         self.last_ms = (time.perf_counter() - t0) * 1000.0
+        self.last_cpu_ms = (time.thread_time() - c0) * 1000.0
+        self._costs.append((self.last_ms, self.last_cpu_ms))
         return depth, conf
 
     def predict(self, rgb: np.ndarray) -> np.ndarray:

@@ -30,7 +30,8 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from nets.depth import DepthNetConfig, PredictorConfig, build_depth_net, model_from_checkpoint, read_checkpoint, save_checkpoint
+from nets.depth import (DepthNetConfig, PredictorConfig, build_depth_net, model_from_checkpoint, pack_checkpoint, read_checkpoint,
+                        save_checkpoint)
 from nets.depth_data import AugmentConfig, DepthSample, DepthSourceConfig, TrainItem, load_source, make_item
 from nets.depth_losses import berhu_loss, confidence_nll, photometric_loss, scale_invariant_loss, smoothness_loss
 from nets.depth_metrics import DepthMetricAccumulator
@@ -107,6 +108,9 @@ class TrainDepthConfig(BaseModel):
     """Continue this run's checkpoint (model, optimiser, scheduler, iteration)."""
     out_dir: str = "weights/depth"
     """Where checkpoints and logs go (weights/ is not versioned)."""
+    pack_to: str | None = None
+    """After training, write best.pth (last.pth without validation) here as a float16 model-only
+    checkpoint (``nets.depth.pack_checkpoint``): how the shipped weights/depth_mobilenet_kitti.pth is made."""
     seed: int = 0
     """Seed of sampling and augmentation."""
     num_threads: int = Field(2, ge=1)
@@ -301,6 +305,10 @@ def train_depth(cfg: TrainDepthConfig) -> Path:
         if saved_it != it:
             _validate_and_save(model, val_samples, cfg, it, best, checkpoint, logf, t0)
         logf.close()
+    if cfg.pack_to:
+        best_path = out / "best.pth"
+        src = best_path if best_path.is_file() else out / "last.pth"
+        log.info("packed %s as float16 into %s", src, pack_checkpoint(src, cfg.pack_to))
     return out / "last.pth"
 
 
