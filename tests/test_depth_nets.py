@@ -17,6 +17,8 @@ from nets.depth import (
     build_depth_net,
     export_onnx,
     load_depth_predictor,
+    pack_checkpoint,
+    read_checkpoint,
     save_checkpoint,
     warp_depth,
 )
@@ -252,6 +254,58 @@ def test_load_depth_predictor_errors(tmp_path: Path):
     save_checkpoint(tmp_path / "mismatch.pth", model, TINY_MB, PredictorConfig())
     with pytest.raises(DepthError, match="do not fit"):
         load_depth_predictor(str(tmp_path / "mismatch.pth"))
+
+
+def test_packed_checkpoint_is_half_and_predicts_like_the_original(tmp_path: Path):
+    model = _save_tiny(tmp_path / "d.pth", TINY_MB)
+    packed = pack_checkpoint(tmp_path / "d.pth", tmp_path / "p.pth")
+    ckpt = read_checkpoint(packed)
+    assert ckpt["optimizer"] is None and {v.dtype for v in ckpt["model"].values() if v.is_floating_point()} == {torch.float16}
+    assert packed.stat().st_size < 0.6 * (tmp_path / "d.pth").stat().st_size
+    pred = load_depth_predictor(str(packed))
+    assert all(p.dtype == torch.float32 for p in pred.model.parameters())
+    rgb = np.random.default_rng(1).integers(0, 255, (48, 64, 3), dtype=np.uint8)
+    ref = DepthNetPredictor(model, (48, 64), 1).predict(rgb)
+    np.testing.assert_allclose(pred.predict(rgb), ref, rtol=2e-2)
+
+
+def test_shipped_default_weights_load_and_predict(tmp_path: Path):
+    """weights/depth_mobilenet_kitti.pth (committed): loads from the repository, float16 on disk,
+    float32 in the net, finite positive metric depth at the image size; a damaged copy is one error line."""
+    from slam.paths import default_depth_weights
+
+    path = default_depth_weights()
+    assert path is not None, "weights/depth_mobilenet_kitti.pth is missing from the checkout"
+    assert path.stat().st_size < 10e6
+    pred = load_depth_predictor(str(path))
+    assert pred.net_cfg.arch == "mobilenet_v2" and pred.input_hw == (128, 416)
+    assert all(p.dtype == torch.float32 for p in pred.model.parameters())
+    # A road-like image: bright sky above a darker, textured ground. The net is metric for
+    # KITTI's camera: the bottom rows (the road just ahead) must be nearer than the middle.
+    rng = np.random.default_rng(0)
+    rgb = np.full((120, 390, 3), 200, np.uint8)
+    rgb[60:] = rng.integers(60, 120, (60, 390, 1), dtype=np.uint8)
+    d = pred.predict(rgb)
+    assert d.shape == (120, 390) and d.dtype == np.float32 and np.isfinite(d).all() and (d > 0).all()
+    assert np.median(d[-10:]) < np.median(d[55:65]) and 1.0 < np.median(d[-10:]) < 20.0
+    bad = tmp_path / "cut.pth"
+    bad.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(DepthError, match=r"cut\.pth: not a semslam depth checkpoint"):
+        load_depth_predictor(str(bad))
+
+
+@pytest.mark.parametrize("name", ["train_depth_default.yaml", "train_depth_mixed.yaml"])
+def test_default_model_configs_never_see_kitti_07(name):
+    """The shipped network's recipe (and its ablation) compose, and KITTI 07, the evaluation
+    sequence, is in neither their training nor their validation sources."""
+    import yaml
+
+    from nets.train_depth import TrainDepthConfig
+
+    cfg = TrainDepthConfig(**yaml.safe_load((Path(__file__).resolve().parents[1] / "configs" / name).read_text()))
+    sources = cfg.train + cfg.val
+    assert sources and cfg.net.arch == "mobilenet_v2" and cfg.time_limit_min <= 30
+    assert not [s for s in sources if "07" in (s.sequence or "") or "kitti_odometry_07" in (s.path or "")]
 
 
 def test_predictor_rejects_non_rgb(tmp_path: Path):

@@ -14,8 +14,8 @@ from slam.paths import shared_dir
 ROOT = Path(__file__).resolve().parents[1]
 CONFIGS = ROOT / "configs"
 DATA = shared_dir() / "data"
-NOT_RUN_PRESETS = {"train_depth_kitti.yaml", "camera_example.yaml"}  # a training config, a camera file
-PRESETS = sorted(p.name for p in CONFIGS.glob("*.yaml") if p.name not in NOT_RUN_PRESETS)
+NOT_RUN_PRESETS = {"camera_example.yaml"}  # a camera file; train_*.yaml are training configs
+PRESETS = sorted(p.name for p in CONFIGS.glob("*.yaml") if p.name not in NOT_RUN_PRESETS and not p.name.startswith("train_"))
 KINDS = {"kitti_stereo.yaml": "kitti", "kitti_mono.yaml": "kitti", "tum_rgbd.yaml": "tum",
          "euroc_stereo.yaml": "euroc", "nyu.yaml": "nyu", "folder.yaml": "folder"}
 
