@@ -79,6 +79,10 @@ def _print_summary(summary) -> None:
     t.add_row("lost frames", str(summary.n_lost))
     t.add_row("keyframes", str(summary.n_keyframes))
     t.add_row("map points", str(summary.n_map_points))
+    src = (summary.metrics or {}).get("depth_source")
+    if src:
+        w = (summary.metrics or {}).get("depth_weights")
+        t.add_row("depth", src + (f" ({w})" if w else ""))
     sem = (summary.metrics or {}).get("semantic")
     if sem:
         t.add_row("objects", f"{sem['objects']} ({sem['detector']}, {sem['detections']} detections on {sem['keyframes']} keyframes)")
@@ -145,8 +149,8 @@ def run(
     dataloader: str = typer.Argument(..., help="Dataset loader (see `semslam datasets`)."),
     path: Optional[Path] = typer.Argument(None, help="Dataset path."),
     sequence: Optional[str] = typer.Option(None, "--sequence", "-s", help="Sequence (KITTI: 00..21)."),
-    depth: Optional[DepthChoice] = typer.Option(None, "--depth", help="Depth source: auto (default: sensor, else stereo, else the network when weights are given, else mono), sensor, stereo, net or mono (no depth: two-view initialisation, triangulation)."),
-    depth_weights: Optional[Path] = typer.Option(None, "--depth-weights", help="Depth network weights (--depth net)."),
+    depth: Optional[DepthChoice] = typer.Option(None, "--depth", help="Depth source: auto (default: the network when weights are given, else sensor, else stereo, else mono), sensor, stereo, net (without --depth-weights: the shipped weights/depth_mobilenet_kitti.pth) or mono (no depth: two-view initialisation, triangulation)."),
+    depth_weights: Optional[Path] = typer.Option(None, "--depth-weights", help="Depth network weights (--depth net; default: the shipped weights/depth_mobilenet_kitti.pth)."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config overriding the defaults."),
     n_frames: Optional[int] = typer.Option(None, "--n-frames", "-n", help="Process at most this many frames."),
     start: Optional[int] = typer.Option(None, "--start", help="First frame index."),
@@ -359,7 +363,7 @@ def bench_tracking(
     sequence: str = typer.Option("07", "--sequence", "-s"),
     n_frames: int = typer.Option(60, "--n-frames", "-n"),
     depth: DepthChoice = typer.Option(DepthChoice.stereo, "--depth", help="Depth source for the tracked run (stereo needs a pair, net needs weights)."),
-    depth_weights: Optional[Path] = typer.Option(None, "--depth-weights", help="Depth network weights (--depth net)."),
+    depth_weights: Optional[Path] = typer.Option(None, "--depth-weights", help="Depth network weights (--depth net; default: the shipped weights/depth_mobilenet_kitti.pth)."),
 ) -> None:
     """Per-module ms per frame, and tracking time against ORB extraction + one descriptor match."""
     from app.bench import bench_tracking as run_bench

@@ -28,6 +28,7 @@ from slam.datasets import Dataset, build_dataset
 from slam.errors import ConfigError, DepthError, OutputError, SemslamError
 from slam.files import describe_os_error
 from slam.metrics import evaluate
+from slam.paths import DEFAULT_DEPTH_WEIGHTS, default_depth_weights
 from slam.system import SlamSystem
 
 log = logging.getLogger(__name__)
@@ -181,10 +182,18 @@ class Pipeline:
         stop = n if d.n_frames is None else min(n, d.start + d.n_frames)
         self.indices = range(d.start, stop)
         depth = cfg.slam.depth
-        resolved = resolve_depth_source(depth.source, self.dataset.has_depth, self.dataset.has_stereo, depth.weights)
+        shipped = default_depth_weights() if depth.shipped_weights and not depth.weights else None
+        resolved = resolve_depth_source(depth.source, self.dataset.has_depth, self.dataset.has_stereo, depth.weights,
+                                        shipped is not None and depth.auto_shipped_net)
+        update: dict = {}
         if resolved != depth.source:
             log.info("depth auto: %s", resolved)
-            cfg = cfg.model_copy(update={"slam": cfg.slam.model_copy(update={"depth": depth.model_copy(update={"source": resolved})})})
+            update["source"] = resolved
+        if resolved == "net" and not depth.weights and shipped is not None:
+            log.info("depth net: the shipped model %s", shipped)
+            update["weights"] = str(shipped)
+        if update:
+            cfg = cfg.model_copy(update={"slam": cfg.slam.model_copy(update={"depth": depth.model_copy(update=update)})})
             self.cfg = cfg
         _check_depth_source(cfg, self.dataset)
         self.system = SlamSystem(cfg.slam, self.dataset.camera, predictor=build_predictor(cfg))
@@ -331,7 +340,9 @@ class Pipeline:
                 "frames_planned": len(self.indices), "frames_tracked": summary.n_tracked,
                 "frames_before_init": summary.n_before_init, "lost_frames": summary.n_lost,
                 "keyframes": len(self.system.keyframes), "map_points": self.system.frontend.map.n_alive,
-                "depth_source": self.cfg.slam.depth.source, "init_frame": self.system.frontend.init_frame}
+                "depth_source": self.cfg.slam.depth.source,
+                "depth_weights": self.cfg.slam.depth.weights if self.cfg.slam.depth.source == "net" else None,
+                "init_frame": self.system.frontend.init_frame}
 
     def _judge(self, summary: RunSummary) -> None:
         """A run that ran to the end but never initialised or tracked too little is "failed"."""
@@ -401,6 +412,9 @@ class Pipeline:
     def _final_outputs(self, writer: ResultsWriter, summary: RunSummary, metrics: dict) -> None:
         sysm = self.system
         metrics.update({"fps": summary.fps, "timings_ms_per_frame": summary.timings_ms})
+        predictor = getattr(sysm.depth_source, "predictor", None)
+        if hasattr(predictor, "cost_summary"):
+            metrics["depth_net"] = {"weights": self.cfg.slam.depth.weights, **predictor.cost_summary()}
         if not summary.n_frames:
             return
         ts, poses = self.final_poses()
@@ -450,7 +464,8 @@ def _check_depth_source(cfg: RunConfig, ds: Dataset) -> None:
     can = [f"--depth {s}" for s, ok in (("sensor", ds.has_depth), ("stereo", ds.has_stereo)) if ok]
     others = f"; this dataset also works with {' or '.join(can)}" if can else ""
     if src == "net" and not cfg.slam.depth.weights:
-        raise DepthError(f"--depth net needs --depth-weights PATH (a checkpoint of `semslam train depth`){others}")
+        why = "shipped_weights is off" if not cfg.slam.depth.shipped_weights else f"weights/{DEFAULT_DEPTH_WEIGHTS} is not in this checkout"
+        raise DepthError(f"--depth net needs --depth-weights PATH (a checkpoint of `semslam train depth`; {why}){others}")
     if src == "sensor" and not ds.has_depth:
         alt = " or ".join(can + ["--depth net --depth-weights PATH"])
         raise DepthError(f"{ds.loader_name}: the dataset has no depth sensor; use {alt}")

@@ -9,6 +9,6 @@ dataset:
     camera: configs/camera_example.yaml
 slam:
   depth:
-    source: auto  # net with --depth-weights, else mono
+    source: auto  # net with --depth-weights, else mono; --depth net: the shipped net
 loops:
   graph_mode: sim3

@@ -3,11 +3,12 @@
 # initialisation, triangulation; scale arbitrary). Either way the scale drifts: Sim(3) pose graph.
 #   semslam run kitti PATH -s 07 --config configs/kitti_mono.yaml                     # mono
 #   semslam run kitti PATH -s 07 --config configs/kitti_mono.yaml --depth-weights W.pt  # learned depth
+#   semslam run kitti PATH -s 07 --config configs/kitti_mono.yaml --depth net             # the shipped network (weights/)
 dataset:
   loader: kitti
 slam:
   depth:
-    source: auto  # net with --depth-weights, else mono (this preset never uses the stereo pair)
+    source: auto  # net with --depth-weights, else mono (this preset never uses the stereo pair); --depth net: the shipped net
     max_depth_m: 40.0
 loops:
   graph_mode: sim3

@@ -55,7 +55,14 @@ class DepthConfig(BaseModel):
     max_depth_m: float = Field(40.0, gt=0)
     """Depths above this are masked as invalid (stereo and nets are unreliable far away)."""
     weights: str | None = None
-    """Path to the depth network weights (``source: net``)."""
+    """Path to the depth network weights (``source: net``); unset: the shipped model (``shipped_weights``)."""
+    shipped_weights: bool = True
+    """Without ``weights``, ``net`` uses the shipped network ``weights/depth_mobilenet_kitti.pth``
+    (trained on KITTI 06, see weights/MODEL_CARD.md); false: ``net`` needs ``weights``."""
+    auto_shipped_net: bool = False
+    """``auto`` on a dataset with neither depth nor stereo (and no ``weights``) picks the shipped network
+    instead of mono. Off: on KITTI 07 frames 0-159 the shipped network tracked worse than mono
+    (ATE Sim(3) 0.60 m at scale 1.36 against 0.40 m; weights/MODEL_CARD.md)."""
     sgbm_num_disparities: int = Field(128, ge=16, multiple_of=16)
     """SGBM disparity search range in pixels (a multiple of 16)."""
     sgbm_block_size: int = Field(11, ge=3)
@@ -165,9 +172,11 @@ class NoDepth:
         return None
 
 
-def resolve_depth_source(source: str, has_depth: bool, has_stereo: bool, net_weights: str | None) -> str:
+def resolve_depth_source(source: str, has_depth: bool, has_stereo: bool, net_weights: str | None,
+                         shipped_net: bool = False) -> str:
     """The depth source ``auto`` stands for: given weights make it the network; else the dataset's depth
-    sensor, else its stereo pair, else ``mono`` (triangulation only). Other sources are returned as given."""
+    sensor, else its stereo pair, else the shipped network when ``shipped_net`` (it is there and
+    allowed), else ``mono`` (triangulation only). Other sources are returned as given."""
     if source != "auto":
         return source
     if net_weights:
@@ -176,6 +185,8 @@ def resolve_depth_source(source: str, has_depth: bool, has_stereo: bool, net_wei
         return "sensor"
     if has_stereo:
         return "stereo"
+    if shipped_net:
+        return "net"
     return "mono"
 
 

@@ -15,6 +15,17 @@ def project_weights_dir() -> Path:
     return Path(__file__).resolve().parents[1] / "weights"
 
 
+DEFAULT_DEPTH_WEIGHTS = "depth_mobilenet_kitti.pth"
+"""File name of the shipped depth network in ``weights/`` (trained by ``configs/train_depth_default.yaml``)."""
+
+
+def default_depth_weights() -> Path | None:
+    """The shipped depth network ``weights/depth_mobilenet_kitti.pth`` (see weights/MODEL_CARD.md), or
+    None when this checkout has no such file."""
+    p = project_weights_dir() / DEFAULT_DEPTH_WEIGHTS
+    return p if p.is_file() else None
+
+
 def shared_dir() -> Path:
     """The shared folder (may not exist: callers check and explain what is missing)."""
     env = os.environ.get("SEMSLAM_SHARED")

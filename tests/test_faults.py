@@ -271,7 +271,7 @@ SWEEP = {
     "kitti-poses-count": (_kitti(poses="1 0 0 0 0 1 0 0 0 0 1 0\n"), ("00.txt: 1 poses for 3 images",)),
     "kitti-color-nope": (lambda t: [*_kitti()(t), "--opt", "color=nope"], ("option color='nope': expected true or false",)),
     "kitti-unknown-option": (lambda t: [*_kitti()(t), "--opt", "colour=true"], ("unknown option(s) colour", "expected color")),
-    "kitti-mono-sensor-depth": (_kitti(), ("no depth sensor", "--depth net --depth-weights PATH")),
+    "kitti-mono-sensor-depth": (lambda t: [*_kitti()(t), "--depth", "sensor"], ("no depth sensor", "--depth net --depth-weights PATH")),
     "kitti-mono-stereo-depth": (lambda t: [*_kitti()(t), "--depth", "stereo"], ("no rectified stereo pair",)),
     "tum-no-rgb-txt": (lambda t: ["run", "tum", t], ("rgb.txt: not found",)),
     "tum-rgb-txt-garbage": (_tum(rgb_txt="abc\n"), ("rgb.txt: line 1 is not 'timestamp filename'",)),
@@ -338,7 +338,8 @@ SWEEP = {
     "opt-no-equals": (_synthetic("--opt", "n_frames"), ("--opt 'n_frames': expected KEY=VALUE",)),
     "start-past-end": (_synthetic("--start", "10"), ("--start 10 is past the end of the sequence (3 frames)",)),
     "n-frames-zero": (_synthetic("-n", "0"), ("dataset.n_frames",)),
-    "depth-net-no-weights": (_synthetic("--depth", "net"), ("--depth net needs --depth-weights PATH", "also works with --depth sensor")),
+    "depth-net-no-weights": (_config({**FAST, "slam": {"depth": {"source": "net", "shipped_weights": False}}}),
+                             ("--depth net needs --depth-weights PATH", "shipped_weights is off", "also works with --depth sensor")),
     "depth-stereo-synthetic": (_synthetic("--depth", "stereo"), ("no rectified stereo pair", "--depth sensor")),
     "eval-max-dt-negative": (lambda t: ["eval", t, "--max-dt", "-1"], ("--max-dt -1.0: expected a tolerance in seconds >= 0",)),
     "eval-missing": (lambda t: ["eval", t / "nope"], ("nope: no such results folder",)),
@@ -441,8 +442,9 @@ def test_sweep(case, tmp_path, capsys, monkeypatch):
 
 def test_depth_net_hint_fits_the_dataset(tmp_path, capsys, fast_cfg):
     """A mono dataset is not told to use --depth sensor or stereo, which it cannot."""
+    no_shipped = write_yaml(tmp_path / "no_shipped.yaml", {**FAST, "slam": {"depth": {"shipped_weights": False}}})
     line = assert_one_error(run_cli(capsys, "run", "kitti", kitti_tree(tmp_path / "k"), "-s", "00", "--depth", "net",
-                                    "-c", fast_cfg, "-o", tmp_path / "out"), "--depth net needs --depth-weights PATH")
+                                    "-c", no_shipped, "-o", tmp_path / "out"), "--depth net needs --depth-weights PATH")
     assert "sensor" not in line and "stereo" not in line
 
 

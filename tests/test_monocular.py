@@ -11,6 +11,7 @@ from app.config import load_config
 from app.pipeline import Pipeline
 from slam.datasets import build_dataset
 from slam.depth import resolve_depth_source
+from slam.errors import DepthError
 from slam.features import FeatureConfig, OrbExtractor, extract_features
 from slam.geometry import inv_se3, rotation_angle_deg
 from slam.initializer import InitializerConfig, TwoViewInitializer
@@ -91,6 +92,52 @@ def test_auto_depth_resolution():
     assert resolve_depth_source("auto", False, False, None) == "mono"
     assert resolve_depth_source("auto", True, False, "w.pt") == "net"
     assert resolve_depth_source("stereo", True, True, None) == "stereo"
+    # The shipped network comes after the dataset's own depth, before mono.
+    assert resolve_depth_source("auto", False, False, None, shipped_net=True) == "net"
+    assert resolve_depth_source("auto", True, False, None, shipped_net=True) == "sensor"
+    assert resolve_depth_source("auto", False, True, None, shipped_net=True) == "stereo"
+
+
+def test_auto_stays_mono_unless_the_shipped_network_is_allowed(tmp_path):
+    ds = build_dataset("synthetic", None, n_frames=8, width=320, height=240)
+    ds.has_depth = False
+    cfg = load_config(None, {"dataset": {"loader": "synthetic"}, "detector": {"name": "none"}, "output": {"out_dir": str(tmp_path)}})
+    assert cfg.slam.depth.source == "auto" and not cfg.slam.depth.auto_shipped_net
+    p = Pipeline(cfg, dataset=ds)
+    assert p.cfg.slam.depth.source == "mono" and p.cfg.slam.depth.weights is None
+
+
+@pytest.mark.parametrize("source", ["auto", "net"])
+def test_net_and_allowed_auto_use_the_shipped_network_without_weights(tmp_path, source):
+    """No --depth-weights, a dataset with neither depth nor stereo: net (and auto with
+    auto_shipped_net) load the shipped weights/depth_mobilenet_kitti.pth; metrics.json names it."""
+    from slam.paths import default_depth_weights
+
+    shipped = default_depth_weights()
+    assert shipped is not None, "weights/depth_mobilenet_kitti.pth is missing from the checkout"
+    ds = build_dataset("synthetic", None, n_frames=8, width=320, height=240)
+    ds.has_depth = False
+    cfg = load_config(None, {"dataset": {"loader": "synthetic", "n_frames": 3}, "detector": {"name": "none"},
+                             "slam": {"depth": {"source": source, "auto_shipped_net": source == "auto"}},
+                             "output": {"out_dir": str(tmp_path), "plots": False}})
+    p = Pipeline(cfg, dataset=ds)
+    assert p.cfg.slam.depth.source == "net" and p.cfg.slam.depth.weights == str(shipped)
+    assert p.system.depth_source.name == "net"
+    s = p.run(progress=False)
+    m = json.loads((s.run_dir / "metrics.json").read_text())
+    assert m["depth_source"] == "net" and m["depth_weights"] == str(shipped) and m["frames"] == 3
+    net = m["depth_net"]
+    assert net["weights"] == str(shipped) and net["calls"] == 3 and net["input_hw"] == [128, 416]
+    assert 0 < net["cpu_ms_median"] and 0 < net["ms_median"]
+
+
+def test_net_without_any_weights_names_what_is_missing(tmp_path):
+    ds = build_dataset("synthetic", None, n_frames=4, width=320, height=240)
+    ds.has_depth = False
+    cfg = load_config(None, {"dataset": {"loader": "synthetic"}, "detector": {"name": "none"},
+                             "slam": {"depth": {"source": "net", "shipped_weights": False}}, "output": {"out_dir": str(tmp_path)}})
+    with pytest.raises(DepthError, match="needs --depth-weights PATH.*shipped_weights is off"):
+        Pipeline(cfg, dataset=ds)
 
 
 def test_auto_runs_mono_on_a_dataset_without_depth(tmp_path):
