@@ -116,11 +116,15 @@ def test_config_typo_is_an_error(tmp_path):
     _one_line_error(cli("run", "synthetic", "--config", f, "--no-progress"), "n_featurez")
 
 
-def test_depth_net_without_weights_is_one_clear_line(shared_data):
+def test_depth_net_without_any_weights_is_one_clear_line(shared_data, tmp_path):
+    """--depth net with the shipped network turned off and no --depth-weights (with it, the run goes on)."""
     root = shared_data / "kitti_odometry_07_f0000-0159"
     if not root.exists():
         pytest.skip(f"{root} absent")
-    _one_line_error(cli("run", "kitti", root, "-s", "07", "--depth", "net", "--no-progress"), "--depth net")
+    cfg = tmp_path / "no_shipped.yaml"
+    cfg.write_text("slam:\n  depth:\n    shipped_weights: false\n")
+    _one_line_error(cli("run", "kitti", root, "-s", "07", "--depth", "net", "-c", cfg, "-o", tmp_path / "out", "--no-progress"),
+                    "--depth net needs --depth-weights PATH", "shipped_weights is off")
 
 
 def test_stereo_on_mono_dataset_is_an_error(shared_data):
