@@ -339,7 +339,8 @@ SWEEP = {
     "opt-no-equals": (_synthetic("--opt", "n_frames"), ("--opt 'n_frames': expected KEY=VALUE",)),
     "start-past-end": (_synthetic("--start", "10"), ("--start 10 is past the end of the sequence (3 frames)",)),
     "n-frames-zero": (_synthetic("-n", "0"), ("dataset.n_frames",)),
-    "depth-net-no-weights": (_synthetic("--depth", "net"), ("--depth net needs --depth-weights PATH", "also works with --depth sensor")),
+    "depth-net-no-weights": (_config({**FAST, "slam": {"depth": {"source": "net", "shipped_weights": False}}}),
+                             ("--depth net needs --depth-weights PATH", "shipped_weights is off", "also works with --depth sensor")),
     "depth-stereo-synthetic": (_synthetic("--depth", "stereo"), ("no rectified stereo pair", "--depth sensor")),
     "eval-max-dt-negative": (lambda t: ["eval", t, "--max-dt", "-1"], ("--max-dt -1.0: expected a tolerance in seconds >= 0",)),
     "eval-missing": (lambda t: ["eval", t / "nope"], ("nope: no such results folder",)),
@@ -442,8 +443,9 @@ def test_sweep(case, tmp_path, capsys, monkeypatch):
 
 def test_depth_net_hint_fits_the_dataset(tmp_path, capsys, fast_cfg):
     """A mono dataset is not told to use --depth sensor or stereo, which it cannot."""
+    no_shipped = write_yaml(tmp_path / "no_shipped.yaml", {**FAST, "slam": {"depth": {"shipped_weights": False}}})
     line = assert_one_error(run_cli(capsys, "run", "kitti", kitti_tree(tmp_path / "k"), "-s", "00", "--depth", "net",
-                                    "-c", fast_cfg, "-o", tmp_path / "out"), "--depth net needs --depth-weights PATH")
+                                    "-c", no_shipped, "-o", tmp_path / "out"), "--depth net needs --depth-weights PATH")
     assert "sensor" not in line and "stereo" not in line
 
 
