@@ -8,7 +8,10 @@ dataset:
   loader: kitti
 slam:
   depth:
-    source: auto  # net with --depth-weights, else mono (this preset never uses the stereo pair); --depth net: the shipped net
+    source: auto  # net with --depth-weights, else mono (a stereo sequence: its pair); --depth net: the shipped net
     max_depth_m: 40.0
+  frontend:
+    mapping:
+      net_depth_max_m: 40.0  # network depth counts out to 40 m, not the 3.2 m of RGB-D's virtual baseline
 loops:
   graph_mode: sim3

@@ -140,6 +140,8 @@ class Frontend:
         b = camera.baseline_m or cfg.virtual_baseline_m
         self._bf = camera.fx * b
         self._close_depth_m = cfg.depth_residual_max_baselines * b
+        if depth_kind == "net" and cfg.mapping.net_depth_max_m:
+            self._close_depth_m = cfg.mapping.net_depth_max_m  # a network has no baseline to be close in
         self.map = MapPoints()
         self.keyframes: list[Keyframe] = []
         self.mapper = LocalMapper(cfg.mapping, camera, self.map, self.keyframes, cfg.features.scale_factor,

@@ -79,6 +79,12 @@ class LocalMappingConfig(BaseModel):
     """... that many other keyframes, at the same or a finer scale."""
     stereo_disparity_sigma: float = Field(1.0, gt=0)
     """Stereo depth: disparity sigma as a multiple of the keypoint's sigma (ORB-SLAM2: 1)."""
+    net_depth_max_m: float | None = Field(None, gt=0)
+    """Network depth counts as a measurement (BA's depth term, pose refinement, observation counts)
+    closer than this; None: the RGB-D rule of ``depth_max_baselines`` virtual baselines (3.2 m at
+    0.08 m). On KITTI 07 with the shipped net, 40 m gave ATE Sim(3) 0.392 m at scale 0.90 against
+    0.595 m at 1.36; on the synthetic room with drifting depth it loses BA's gain (0.024 -> 0.059 m),
+    so only the KITTI mono preset sets it."""
     depth_sigma_rel: float = Field(2.0, ge=0)
     """Learned depth: relative depth sigma (sigma_z = this * z) of BA's depth term. A network's errors
     are not independent per frame (its scale drifts), so its depth should seed points and give the
@@ -105,6 +111,9 @@ class LocalMapper:
         self.depth_sigma_per_m2 = depth_sigma_per_m2
         self.baseline_m = camera.baseline_m or virtual_baseline_m
         self.bf = camera.fx * self.baseline_m
+        self.depth_max_m = (cfg.net_depth_max_m if depth_kind == "net" and cfg.net_depth_max_m
+                            else cfg.ba.depth_max_baselines * self.baseline_m)
+        """Keypoint depth counts as a measurement closer than this (ORB-SLAM2's close points)."""
         self.covis = CovisibilityGraph()
         self._recent: list[tuple[int, int]] = []
         self.last_stats: dict = {}
@@ -202,7 +211,7 @@ class LocalMapper:
 
     def _has_depth(self, kf: Keyframe, k: int) -> bool:
         d = kf.features.depth_m[k]
-        return self.depth_kind != "none" and 0 < d < self.cfg.ba.depth_max_baselines * self.baseline_m
+        return self.depth_kind != "none" and 0 < d < self.depth_max_m
 
     # ------------------------------------------------------------- triangulation
     def _triangulate(self, kf: Keyframe, rgb: np.ndarray | None) -> list[int]:
@@ -403,7 +412,7 @@ class LocalMapper:
         octave = np.concatenate([p[4] for p in parts]).astype(np.int64)
         depth = np.concatenate([p[5] for p in parts]).astype(np.float64)
         sigma = self.scale_factor ** octave.astype(np.float64)
-        use_d = (self.depth_kind != "none") & (depth > 0) & (depth < cfg.ba.depth_max_baselines * self.baseline_m)
+        use_d = (self.depth_kind != "none") & (depth > 0) & (depth < self.depth_max_m)
         u_right = np.where(use_d, uv[:, 0] - self.bf / np.where(depth > 0, depth, 1.0), np.nan)
         sigma_d = self._disparity_sigma(sigma, depth)
         # A point seen by one keyframe of the problem carries no information on the poses (it can
@@ -471,7 +480,7 @@ class LocalMapper:
             if self.depth_kind != "none":
                 # RGB-D / stereo: only close points count (ORB-SLAM2).
                 d = kfj.features.depth_m[kp]
-                kp = kp[(d > 0) & (d < cfg.ba.depth_max_baselines * self.baseline_m)]
+                kp = kp[(d > 0) & (d < self.depth_max_m)]
             total = len(kp)
             if total == 0:
                 continue

@@ -129,3 +129,17 @@ def test_local_ba_lowers_the_error_with_noisy_depth():
     on = track_synthetic(80, 0.004, 0.0, ba=True)
     assert on["tracked"] == off["tracked"] == 80
     assert on["ate_se3"] < 0.8 * off["ate_se3"], (on["ate_se3"], off["ate_se3"])
+
+
+def test_network_depth_has_its_own_range():
+    """net_depth_max_m lets network depth count out to its range; sensor depth keeps the virtual-baseline rule."""
+    ds = build_dataset("synthetic", None, n_frames=10, width=320, height=240)
+    cfg = FrontendConfig.model_validate({"mapping": {"net_depth_max_m": 40.0}})
+    net = Frontend(cfg, ds.camera, depth_kind="net")
+    sensor = Frontend(cfg, ds.camera, depth_kind="sensor")
+    default = Frontend(FrontendConfig(), ds.camera, depth_kind="net")
+    b = cfg.virtual_baseline_m
+    assert net.mapper.depth_max_m == 40.0 and net._close_depth_m == 40.0
+    assert sensor.mapper.depth_max_m == pytest.approx(cfg.mapping.ba.depth_max_baselines * b)
+    assert default.mapper.depth_max_m == pytest.approx(cfg.mapping.ba.depth_max_baselines * b)
+    assert default._close_depth_m == pytest.approx(cfg.depth_residual_max_baselines * b)
