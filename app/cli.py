@@ -549,19 +549,24 @@ _NPROC_OPT = typer.Option(1, "--nproc", min=1, help="Data-parallel processes on 
                                                    "batch_size stays the global batch. Under torchrun leave it at 1.")
 
 
+def _launch_training(train, cfg, nproc: int, checkpoint: str) -> None:
+    """``train(cfg)`` on ``nproc`` processes (``nets.distributed.launch``); rank 0 prints the checkpoint path."""
+    import os
+
+    from nets.distributed import launch
+
+    launch(train, cfg, nproc)
+    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank gets here; one says it
+        typer.echo(str(Path(cfg.out_dir) / checkpoint))
+
+
 @train_app.command("metricnet")
 def train_metricnet_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE."),
                         nproc: int = _NPROC_OPT) -> None:
     """MetricNet (seed 001) on place pairs from posed sequences or a loop ground-truth matrix."""
-    import os
-
-    from nets.distributed import launch
     from nets.train_metricnet import MetricNetTrainConfig, train_metricnet
 
-    cfg = _train_config(MetricNetTrainConfig, config, set_)
-    launch(train_metricnet, cfg, nproc)
-    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank gets here; one says it
-        typer.echo(str(Path(cfg.out_dir) / "best.pt"))
+    _launch_training(train_metricnet, _train_config(MetricNetTrainConfig, config, set_), nproc, "best.pt")
 
 
 @train_app.command("detector")
@@ -576,15 +581,9 @@ def train_detector_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = t
 def train_depth_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE."),
                     nproc: int = _NPROC_OPT) -> None:
     """The depth network (FCN-8s or the MobileNetV2 variant), supervised or self-supervised."""
-    import os
-
-    from nets.distributed import launch
     from nets.train_depth import TrainDepthConfig, train_depth
 
-    cfg = _train_config(TrainDepthConfig, config, set_)
-    launch(train_depth, cfg, nproc)
-    if os.environ.get("RANK", "0") == "0":  # under torchrun every rank gets here; one says it
-        typer.echo(str(Path(cfg.out_dir) / "last.pth"))
+    _launch_training(train_depth, _train_config(TrainDepthConfig, config, set_), nproc, "last.pth")
 
 
 @app.command("eval-loops")

@@ -48,7 +48,7 @@ class SlamSystem:
         kind = "none" if cfg.depth.source == "mono" else cfg.depth.source
         self.frontend = Frontend(cfg.frontend, camera, depth_kind=kind)
         self._listeners: list[KeyframeListener] = []
-        self._waiting: dict[int, Frame] = {}
+        self._init_ref_frame: Frame | None = None
         """Monocular: the reference frame of the initialisation, which becomes the first keyframe on success."""
 
     def add_keyframe_listener(self, fn: KeyframeListener) -> None:
@@ -66,15 +66,12 @@ class SlamSystem:
         t_depth = (time.perf_counter() - t0) * 1000.0
         result = self.frontend.track(frame.index, frame.timestamp_s, frame.rgb, depth)
         result.timings_ms = {"depth": t_depth, **result.timings_ms}
-        if result.state in ("WAIT", "LOST") and self.frontend.mono:
-            # Keep the initialisation's reference frame: it becomes the first keyframe on success.
-            self._waiting[frame.index] = frame
-            ref = self.frontend.init_reference_index
-            self._waiting = {i: f for i, f in self._waiting.items() if i == ref}
+        if self.frontend.mono and self.frontend.init_reference_index == frame.index:
+            # This frame became the initialisation's reference: on success it is the first keyframe.
+            self._init_ref_frame = frame
         if result.init_reference is not None:
-            ref_frame = self._waiting.pop(result.init_reference)
+            ref_frame, self._init_ref_frame = self._init_ref_frame, None
             self._notify(self.frontend.keyframes[result.keyframe_id - 1], ref_frame, None, result)
-            self._waiting.clear()
         if result.keyframe_id is not None:
             kf = self.frontend.keyframes[result.keyframe_id]
             # Listeners see depth in the map's current scale (a Sim(3) correction rescales it).
