@@ -91,7 +91,11 @@ def _print_summary(summary) -> None:
     sem = (summary.metrics or {}).get("semantic")
     if sem:
         t.add_row("objects", f"{sem['objects']} ({sem['detector']}, {sem['detections']} detections on {sem['keyframes']} keyframes)")
-    t.add_row("fps", f"{summary.fps:.1f}")
+    conc = (summary.metrics or {}).get("concurrency") or {}
+    lat = (summary.metrics or {}).get("latency_ms")
+    t.add_row("fps", f"{summary.fps:.1f}" + (f" (frame time p50 {lat['p50']:.0f} ms, p99 {lat['p99']:.0f} ms)" if lat else "")
+              + ("; sync" if conc.get("mode") == "sync" else
+                 f"; concurrent: {conc['done']}/{conc['submitted']} keyframes through the worker, {conc['dropped']} dropped" if conc else ""))
     lp = (summary.metrics or {}).get("loops")
     if lp:
         t.add_row("loops", f"{lp['loops_accepted']} accepted / {lp['loops_rejected']} rejected of {lp['loops_proposed']} proposals")
@@ -170,6 +174,7 @@ def run(
     serve: bool = typer.Option(False, "--serve", help=SERVE_HELP),
     map_: Optional[Path] = typer.Option(None, "--map", help="Start from this saved map (map.npz or its results folder) and keep mapping it."),
     localize: bool = typer.Option(False, "--localize", help="With --map: localisation only (no new keyframes or points)."),
+    sync: bool = typer.Option(False, "--sync", help="Run tracking, local mapping, the semantic map and loop closing in order on one thread (deterministic; default: keyframe work on a worker thread, local BA in a child process)."),
 ) -> None:
     """Run SLAM on a dataset and write a results folder (with its map.npz)."""
     from app.config import load_config
@@ -194,6 +199,8 @@ def run(
         over["output"] = {"out_dir": str(out_dir)}
     if map_ is not None or localize:
         over["map"] = {"load": None if map_ is None else str(map_), "localize": localize}
+    if sync:
+        over.setdefault("slam", {})["concurrent"] = False
     cfg = load_config(config, over)
     _run_with_viewer(cfg, progress, viz, rrd, serve)
 
@@ -206,13 +213,14 @@ def demo(
     viz: bool = typer.Option(False, "--viz/--no-viz", help=VIZ_HELP),
     rrd: Optional[Path] = typer.Option(None, "--rrd", help=RRD_HELP),
     serve: bool = typer.Option(False, "--serve", help=SERVE_HELP),
+    sync: bool = typer.Option(False, "--sync", help="Run tracking, local mapping, the semantic map and loop closing in order on one thread (deterministic; default: keyframe work on a worker thread, local BA in a child process)."),
 ) -> None:
     """The whole pipeline on the built-in synthetic room loop (sensor depth = exact synthetic depth)."""
     from app.config import load_config
     from app.pipeline import Pipeline
 
     cfg = load_config(None, {"dataset": {"loader": "synthetic", "options": {"n_frames": n_frames}},
-                             "slam": {"depth": {"source": "sensor"}}, "output": {"out_dir": str(out_dir)}})
+                             "slam": {"depth": {"source": "sensor"}, "concurrent": not sync}, "output": {"out_dir": str(out_dir)}})
     _run_with_viewer(cfg, progress, viz, rrd, serve)
 
 
@@ -492,6 +500,23 @@ def bench_mapping_cmd(n_frames: int = typer.Option(150, "--n-frames", help="Fram
     from app.bench import bench_mapping
 
     bench_mapping(n_frames)
+
+
+@bench_app.command("pipeline")
+def bench_pipeline_cmd(
+    case: list[str] = typer.Option(["kitti06", "kitti07", "demo"], "--case", help="kitti06 (stereo), kitti07 (the shipped depth net), demo (the synthetic loop), long (the synthetic loop at --n-frames, default 5000); repeatable."),
+    n_frames: Optional[int] = typer.Option(None, "--n-frames", "-n", help="Frames per case (default: all; long: 5000)."),
+    sync: bool = typer.Option(True, "--sync/--no-sync", help="Also run each case with --sync, for the comparison."),
+    out_dir: Path = typer.Option(Path("/tmp/semslam-bench-pipeline"), "--out-dir", "-o", help="Results root of the runs."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the figures to this JSON file (after each case)."),
+) -> None:
+    """Whole-pipeline fps and frame time p50 / p99, concurrent against --sync, and the ratio to ORB + one match."""
+    from app.bench_pipeline import CASES, bench_pipeline
+
+    bad = [c for c in case if c not in CASES]
+    if bad:
+        raise typer.BadParameter(f"unknown case {bad[0]!r}; expected one of {', '.join(CASES)}", param_hint="--case")
+    bench_pipeline(case, str(out_dir), sync=sync, n_frames=n_frames, json_out=json_out)
 
 
 def _shared_default(path: Optional[Path], name: str, what: str) -> Path:

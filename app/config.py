@@ -99,8 +99,9 @@ class RunConfig(BaseModel):
 
     dataset: DatasetConfig = DatasetConfig()
     """Input data."""
-    slam: SlamConfig = SlamConfig(depth=DepthConfig(source="auto"))
-    """Geometric core: depth source (``auto`` by default: sensor, stereo, the network, else mono) and frontend."""
+    slam: SlamConfig = SlamConfig(depth=DepthConfig(source="auto"), concurrent=True)
+    """Geometric core: depth source (``auto`` by default: sensor, stereo, the network, else mono),
+    frontend, and concurrency (on by default; ``--sync`` turns it off)."""
     output: OutputConfig = OutputConfig()
     """Results folder."""
     detector: DetectorConfig = DetectorConfig()

@@ -218,6 +218,9 @@ class Pipeline:
         self.viewer = viewer or NullViewer()
         self.trajectory: list[tuple[int, float, np.ndarray]] = []
         """Per frame: (index, timestamp_s, T_world_cam as tracked); corrected poses come from the back end."""
+        self.latency_ms: list[float] = []
+        """Per frame: its time on the tracking thread (sync: load, depth, tracking, outputs; concurrent:
+        from the end of the previous frame, waits included), whose mean is 1 / fps."""
         self._before_init: set[int] = set()
         """Frames before the map started (``WAIT``): they have no pose and stay out of the evaluation."""
 
@@ -316,6 +319,8 @@ class Pipeline:
         totals: dict[str, float] = {}
         t_start = time.perf_counter()
         bar = None
+        frames = None
+        lock = _HeldLock(self.system.lock)
         error: BaseException | None = None
         with _StopRequest() as stop:
             try:
@@ -323,16 +328,19 @@ class Pipeline:
                 bar = _progress(progress, len(self.indices))
                 t_flush = time.perf_counter()
                 kf_flushed = 0
-                for i in self.indices:
+                frames = self._frames()
+                t_end = time.perf_counter()
+                for i, (frame, depth_pre, t_depth), t_load in frames:
                     if stop.signum is not None:
                         break
                     t0 = time.perf_counter()
-                    frame = ds[i]
-                    t_load = (time.perf_counter() - t0) * 1000.0
-                    result, depth = self.system.process(frame)
+                    result, depth = self.system.process(frame, depth_pre)
+                    if t_depth is not None:
+                        result.timings_ms["depth"] = t_depth  # computed ahead, in the prefetch thread
+                    t_out = time.perf_counter()
+                    lock.__enter__()
                     self.backend.add_frame(result)
                     kfs = self.system.keyframes
-                    t_out = time.perf_counter()
                     self.trajectory.append((i, result.timestamp_s, result.T_world_cam))
                     # The frame's row first, then its keyframe: keyframes.csv never runs ahead of the poses.
                     writer.frame(result, (time.perf_counter() - t0) * 1000.0, self.system.frontend.map_id)
@@ -357,16 +365,26 @@ class Pipeline:
                         writer.metrics(self._live_metrics(summary))
                         t_flush = time.perf_counter()
                     t_out = (time.perf_counter() - t_out) * 1000.0
-                    total = (time.perf_counter() - t0) * 1000.0
+                    self.viewer.update(frame, result, depth, self)
+                    lock.__exit__()
+                    # The frame's time on the tracking thread, from the end of the previous frame (so
+                    # it includes waiting for the prefetched frame); its mean is 1 / fps.
+                    total, t_end = (time.perf_counter() - t_end) * 1000.0, time.perf_counter()
+                    if t_depth is None:
+                        total = (t_end - t0) * 1000.0 + t_load  # sync: load, depth and tracking in turn
                     for k, v in {"load": t_load, **result.timings_ms, "output": t_out, "total": total}.items():
                         totals[k] = totals.get(k, 0.0) + v
-                    self.viewer.update(frame, result, depth, self)
+                    self.latency_ms.append(total)
                     if bar is not None:
                         bar.step(result, len(kfs), self.system.frontend.map.n_alive)
             except KeyboardInterrupt:
                 stop.signum = signal.SIGINT
             except BaseException as e:  # noqa: BLE001 (recorded, then re-raised)
                 error = e
+            lock.release_if_held()
+            if frames is not None:
+                frames.close()
+            error = self._stop_workers(error)
             if error is None and stop.signum is not None:
                 summary.status, summary.signal = "interrupted", signal.Signals(stop.signum).name
                 log.warning("interrupted (%s) after %d frames; writing what was computed", summary.signal, summary.n_frames)
@@ -383,6 +401,37 @@ class Pipeline:
             error.add_note(f"the run stopped after {summary.n_frames} frames; partial results in {run_dir} (status crashed)")
             raise error
         return summary
+
+    def _frames(self):
+        """(index, (frame, depth or False), load ms) per frame: read here (sync), or by a prefetch
+        thread a frame ahead, with the frame's depth (concurrent)."""
+        ds = self.dataset
+        if not self.system.concurrent:
+            return _SyncFrames(ds, self.indices)
+        from slam.concurrency import Prefetcher
+
+        source = self.system.depth_source
+
+        def load(i):
+            frame = ds[i]
+            t0 = time.perf_counter()
+            depth = source.depth(frame)
+            return frame, depth, (time.perf_counter() - t0) * 1000.0
+
+        return Prefetcher(load, self.indices, depth=2)
+
+    def _stop_workers(self, error: BaseException | None) -> BaseException | None:
+        """Concurrent mode: let the keyframe worker finish every queued keyframe (a Ctrl-C too: the
+        keyframes tracked so far are mapped and written), then stop it and the BA process."""
+        try:
+            self.system.close()
+        except Exception as e:  # noqa: BLE001 (the worker's error: the run crashed)
+            if error is None:
+                return e
+            log.warning("keyframe worker: %s", _one_line(e))
+        except KeyboardInterrupt:
+            log.warning("keyframe worker not drained (second Ctrl-C); writing what is mapped")
+        return error
 
     def _write_maps(self, writer: ResultsWriter) -> None:
         writer.map_points(self.system.frontend.map, self.system.keyframes)
@@ -468,7 +517,11 @@ class Pipeline:
 
     def _final_outputs(self, writer: ResultsWriter, summary: RunSummary, metrics: dict) -> None:
         sysm = self.system
-        metrics.update({"fps": summary.fps, "timings_ms_per_frame": summary.timings_ms})
+        lat = np.asarray(self.latency_ms)
+        metrics.update({"fps": summary.fps, "timings_ms_per_frame": summary.timings_ms,
+                        "latency_ms": {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                                       "max": float(lat.max())} if len(lat) else None,
+                        "concurrency": self.system.concurrency_summary()})
         predictor = getattr(sysm.depth_source, "predictor", None)
         if hasattr(predictor, "cost_summary"):
             metrics["depth_net"] = {"weights": self.cfg.slam.depth.weights, **predictor.cost_summary()}
@@ -499,6 +552,41 @@ class Pipeline:
             metrics["semantic"] = self.semantic.summary()
         self._save_map(writer)
         metrics["map"] = self.map_summary()
+
+
+class _SyncFrames:
+    """The frames of ``indices`` read in order on this thread (sync mode), as ``Prefetcher`` yields them."""
+
+    def __init__(self, ds: Dataset, indices: range):
+        self.ds, self.indices = ds, indices
+
+    def __iter__(self):
+        for i in self.indices:
+            t0 = time.perf_counter()
+            frame = self.ds[i]
+            yield i, (frame, False, None), (time.perf_counter() - t0) * 1000.0
+
+    def close(self) -> None:
+        pass
+
+
+class _HeldLock:
+    """The map lock as the run loop holds it around a frame's outputs; released once after an exception."""
+
+    def __init__(self, lock):
+        self._lock, self._held = lock, False
+
+    def __enter__(self):
+        self._lock.__enter__()
+        self._held = True
+
+    def __exit__(self, *exc):
+        self._held = False
+        self._lock.__exit__()
+
+    def release_if_held(self) -> None:
+        if self._held:
+            self.__exit__()
 
 
 def _load_weights(load, path, what: str):

@@ -130,7 +130,7 @@ class SemanticMap:
         """Listen to ``system``'s keyframes and read its map points and keyframes (a ``SlamSystem``)."""
         self.map_points = system.frontend.map
         self.keyframes = system.frontend.keyframes
-        system.add_keyframe_listener(self.on_keyframe)
+        system.add_keyframe_listener(self.on_keyframe, prepare=self.detect)
         return self
 
     @property
@@ -142,12 +142,18 @@ class SemanticMap:
         return bool(getattr(self.detector, "is_oracle", False))
 
     # ----------------------------------------------------------------- per keyframe
-    def on_keyframe(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None = None) -> None:
-        """Detect on the keyframe's image and fuse the evidence into its observed map points."""
+    def on_keyframe(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None = None,
+                    dets: Detections | None = None) -> None:
+        """Detect on the keyframe's image (unless ``dets`` has them) and fuse the evidence into its observed map points."""
+        self.add_detections(kf, self.detect(kf, frame) if dets is None else dets)
+
+    def detect(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None = None) -> Detections:
+        """The detector on the keyframe's image: the part that needs no map (a concurrent system runs it
+        without the map lock)."""
         t0 = time.perf_counter()
         dets = detect_frame(self.detector, frame) if self.detector is not None else Detections.empty(self.label_names[1:])
         self.timings_ms["detect"].append((time.perf_counter() - t0) * 1000.0)
-        self.add_detections(kf, dets)
+        return dets
 
     def add_detections(self, kf: Keyframe, dets: Detections) -> None:
         """Fuse ``dets`` (on the keyframe's image) into the points ``kf`` observes."""

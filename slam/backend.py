@@ -88,7 +88,7 @@ class Backend:
         else:
             # After a global relocalisation the measured relative pose is the one to the keyframe
             # relocalised into (a loaded map's), not to the last keyframe before the gap.
-            prev, self.frontend.relocalized_into = self.frontend.relocalized_into, None
+            prev = self.frontend.relocalized_before(kf.id)
             if prev not in self._held:
                 prev = self._last_kf
             if self.frontend.keyframes[prev].map_id != kf.map_id:

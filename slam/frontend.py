@@ -25,6 +25,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
+from slam.concurrency import MapLock
 from slam.features import FeatureConfig, Features, OrbExtractor, extract_features, hamming, select_matches
 from slam.initializer import InitializerConfig, TwoViewInitializer
 from slam.geometry import T_to_rvec_tvec, inv_se3, project, rotation_angle_deg, rvec_tvec_to_T, transform
@@ -176,6 +177,18 @@ class Frontend:
         """Monocular: no map to track against yet (at the start, and after a loss), so try two-view initialisation."""
         self.init_frame: int | None = None
         """Monocular: the frame index on which the (first) map was initialised."""
+        self.lock = MapLock(enabled=False)
+        """The map lock (``slam.concurrency``): held from matching to keyframe insertion; the
+        concurrent system shares one with its keyframe worker."""
+        self.defer_mapping = False
+        """Concurrent mode: a new keyframe's local mapping is left to the keyframe worker
+        (``map_keyframe``); its id is queued in ``pending_mapping``."""
+        self.pending_mapping: list[int] = []
+        self.mapping_busy: Callable[[], bool] | None = None
+        """Concurrent mode: True while the keyframe worker has keyframes to do. Like ORB-SLAM's
+        ``NeedNewKeyFrame``, a busy local mapping gets a new keyframe only when tracking weakens."""
+        self.n_keyframes_deferred = 0
+        self._reloc_prev: dict[int, int] = {}
 
     # ----------------------------------------------------------------- per frame
     def track(self, index: int, timestamp_s: float, rgb: np.ndarray, depth_m: np.ndarray | None) -> FrameResult:
@@ -189,7 +202,10 @@ class Frontend:
             depth_m = depth_m * np.float32(self.depth_scale)
         feats = extract_features(self.extractor, rgb, depth_m, self.camera)
         timings["features"] = _ms(t0)
+        with self.lock:
+            return self._track(index, timestamp_s, rgb, feats, timings)
 
+    def _track(self, index: int, timestamp_s: float, rgb: np.ndarray, feats: Features, timings: dict) -> FrameResult:
         if self._initializing:
             return self._mono_init(index, timestamp_s, rgb, feats, timings)
         if not self.keyframes:
@@ -323,7 +339,14 @@ class Frontend:
     def _local_point_ids(self) -> np.ndarray:
         """Alive points of the reference keyframe's covisibility window (ORB-SLAM's local map)."""
         ref = self.keyframes[-1].id if self.ref_kf_id is None else self.ref_kf_id
-        window = self.mapper.covis.local_window(ref, self.cfg.local_keyframes, 1)
+        if self.pending_mapping and ref in self.pending_mapping:
+            # Keyframes the worker has not mapped yet are not in the covisibility graph: the window of
+            # the newest mapped one, plus the unmapped keyframes themselves.
+            mapped = [k for k in range(ref, -1, -1) if k not in self.pending_mapping and k in self.mapper.covis]
+            window = self.mapper.covis.local_window(mapped[0], self.cfg.local_keyframes, 1) if mapped else []
+            window = window + list(self.pending_mapping)
+        else:
+            window = self.mapper.covis.local_window(ref, self.cfg.local_keyframes, 1)
         ids = np.unique(np.concatenate([self.keyframes[j].point_ids for j in window]))
         ids = ids[ids >= 0]
         return ids[self.map.alive[ids]]
@@ -480,11 +503,11 @@ class Frontend:
         if new_map:
             # A new map of the atlas (the old one is kept; place recognition can merge them).
             self.map_id = max(kf.map_id for kf in self.keyframes) + 1
-        self._add_keyframe(r_index, r_ts, r_rgb, r_feats, T_world_ref, pid_ref)
+        self._add_keyframe(r_index, r_ts, r_rgb, r_feats, T_world_ref, pid_ref, defer=False)
         pid_cur = np.full(len(feats), -1, np.int64)
         pid_cur[res.kp_cur] = ids
         # Two keyframes and their points: BA with ORB-SLAM's 20 iterations of the initial global BA.
-        kf_id = self._add_keyframe(index, timestamp_s, rgb, feats, T_world_cur, pid_cur, ba_iterations=20)
+        kf_id = self._add_keyframe(index, timestamp_s, rgb, feats, T_world_cur, pid_cur, ba_iterations=20, defer=False)
         self._initializing, self._init_ref = False, None
         self.init_frame = index if self.init_frame is None else self.init_frame
         self._T_last = self.keyframes[kf_id].T_world_cam.copy()
@@ -502,12 +525,18 @@ class Frontend:
     def _need_keyframe(self, T_world_cam: np.ndarray, n_tracked: int) -> bool:
         cfg = self.cfg
         T_rel = inv_se3(self.keyframes[-1].T_world_cam) @ T_world_cam
-        return (
+        weak = n_tracked < cfg.kf_min_tracked_ratio * (self._ref_tracked or 0)
+        need = (
             self._frames_since_kf >= cfg.kf_max_frames
-            or n_tracked < cfg.kf_min_tracked_ratio * (self._ref_tracked or 0)
+            or weak
             or np.linalg.norm(T_rel[:3, 3]) > cfg.kf_min_translation_m
             or rotation_angle_deg(T_rel[:3, :3]) > cfg.kf_max_rotation_deg
         )
+        if need and not weak and self.mapping_busy is not None and self.mapping_busy() \
+                and self._frames_since_kf < 2 * cfg.kf_max_frames:
+            self.n_keyframes_deferred += 1
+            return False
+        return need
 
     def _insert_keyframe(self, index, timestamp_s, rgb, feats: Features, T_world_cam, matches: _Matches) -> int:
         """Create points from unmatched keypoints with depth, then run local mapping on the new keyframe.
@@ -546,21 +575,49 @@ class Frontend:
         return self._add_keyframe(index, timestamp_s, rgb, feats, T_world_cam, point_ids)
 
     def _add_keyframe(self, index, timestamp_s, rgb, feats: Features, T_world_cam, point_ids: np.ndarray,
-                      ba_iterations: int | None = None) -> int:
-        """Append the keyframe, then local mapping: observations, triangulation, fusion, culling, local BA."""
+                      ba_iterations: int | None = None, defer: bool = True) -> int:
+        """Append the keyframe, then local mapping (``map_keyframe``), or queue it for the keyframe worker.
+
+        ``defer=False`` maps it at once even in concurrent mode (the monocular initialisation:
+        tracking needs its two keyframes' points).
+        """
         kf_id = len(self.keyframes)
         kf = Keyframe(kf_id, index, timestamp_s, T_world_cam.copy(), feats, point_ids, map_id=self.map_id)
         self.keyframes.append(kf)
+        if self.relocalized_into is not None:
+            self._reloc_prev[kf_id], self.relocalized_into = self.relocalized_into, None
         self.ref_kf_id = kf_id
         self._ref_tracked = None
         self._frames_since_kf = 0
+        if self.defer_mapping and defer:
+            self.pending_mapping.append(kf_id)
+        else:
+            self.map_keyframe(kf_id, rgb, ba_iterations)
+        return kf_id
+
+    def map_keyframe(self, kf_id: int, rgb: np.ndarray | None = None, ba_iterations: int | None = None) -> None:
+        """Local mapping of keyframe ``kf_id``: observations, triangulation, fusion, culling, local BA.
+
+        Keyframes BA moved are handed to ``pose_listeners``; when it moved the newest keyframe the
+        tracker's last pose moves with it, so tracking continues without a jump (in concurrent mode
+        the tracker may be a few frames past that keyframe: it follows the keyframe's change).
+        Call with the map lock held.
+        """
+        kf = self.keyframes[kf_id]
+        T_before = kf.T_world_cam.copy()
         moved = self.mapper.process(kf, rgb, ba_iterations)
         if moved:
-            if kf_id in moved:
-                self._T_last = moved[kf_id].copy()
+            if kf_id in moved and kf_id == self.keyframes[-1].id and self._T_last is not None:
+                if np.array_equal(self._T_last, T_before):
+                    self._T_last = moved[kf_id].copy()  # the keyframe is the last tracked frame (sync mode)
+                else:
+                    self._T_last = moved[kf_id] @ inv_se3(T_before) @ self._T_last
             for fn in self.pose_listeners:
                 fn(moved)
-        return kf_id
+
+    def relocalized_before(self, kf_id: int) -> int | None:
+        """The keyframe a global relocalisation found just before ``kf_id`` was made (once; None if none)."""
+        return self._reloc_prev.pop(kf_id, None)
 
     # ----------------------------------------------------------------- back-end seam
     def apply_correction(self, T_world_kf: dict[int, np.ndarray], scales: dict[int, float] | None = None) -> None:
@@ -576,6 +633,7 @@ class Frontend:
         """
         if not T_world_kf:
             return
+        self.mapper.epoch += 1
         scales = scales or {}
         deltas = {}
         for kf_id, T_new in T_world_kf.items():

@@ -122,6 +122,12 @@ class LocalMapper:
         self.ba_cpu_ms: list[float] = []
         """CPU ms of each local BA on this thread (the figure to read on a busy machine)."""
         self.n_culled_keyframes = 0
+        self.solve = bundle_adjust
+        """The BA solver (``bundle_adjust``'s signature); the concurrent system solves in a child
+        process with the map lock released (``slam.concurrency``)."""
+        self.epoch = 0
+        """Counts corrections of the map from outside (a loop closure): a BA solved across one is discarded."""
+        self.n_ba_discarded = 0
 
     # ------------------------------------------------------------- the keyframe path
     def process(self, kf: Keyframe, rgb: np.ndarray | None = None, ba_iterations: int | None = None) -> dict[int, np.ndarray]:
@@ -178,7 +184,7 @@ class LocalMapper:
         ba = np.asarray(self.ba_ms) if self.ba_ms else np.zeros(0)
         return {"local_ba": self.cfg.ba.enabled, "ba_runs": int(len(ba)),
                 "ba_ms_median": float(np.median(ba)) if len(ba) else None,
-                "ba_ms_max": float(ba.max()) if len(ba) else None,
+                "ba_ms_max": float(ba.max()) if len(ba) else None, "ba_discarded": self.n_ba_discarded,
                 "ba_cpu_ms_median": float(np.median(self.ba_cpu_ms)) if self.ba_cpu_ms else None,
                 "keyframes_culled": self.n_culled_keyframes,
                 "points_seen_by_3_or_more_keyframes": int((n_obs >= 3).sum()),
@@ -424,14 +430,21 @@ class LocalMapper:
         pb = BAProblem({o: self.keyframes[o].T_world_cam for o in members}, set(fixed), mp.xyz[pts[good_pt]],
                        kf_obs[keep], remap[pt_obs[keep]], uv[keep], sigma[keep], u_right[keep], sigma_d[keep])
         ba_cfg = cfg.ba if iterations is None else cfg.ba.model_copy(update={"iterations": iterations, "refine_iterations": iterations})
-        res = bundle_adjust(pb, self.K, self.baseline_m, ba_cfg)
+        epoch = self.epoch
+        res = self.solve(pb, self.K, self.baseline_m, ba_cfg)
         st.update({f"ba_{k}": v for k, v in res.stats.items()})
         if res.stats.get("failed"):
             log.warning("keyframe %d: local BA failed, map left unchanged", kf.id)
             return {}
-        # Write back, erase outlier observations.
+        if epoch != self.epoch:
+            # A loop correction moved the map while the problem was solved elsewhere: its result is stale.
+            self.n_ba_discarded += 1
+            log.info("keyframe %d: local BA discarded (the map was corrected meanwhile)", kf.id)
+            return {}
+        # Write back (points erased meanwhile stay erased), erase outlier observations.
         ids = pts[good_pt]
-        mp.xyz[ids] = res.points
+        live = mp.alive[ids]
+        mp.xyz[ids[live]] = res.points[live]
         single = ~good_pt[pt_obs]
         for o, T in res.poses.items():
             sel = single & (kf_obs == o)
@@ -444,7 +457,7 @@ class LocalMapper:
         for o, k in zip(out_kf.tolist(), out_kp.tolist()):
             kfo = self.keyframes[o]
             p = int(kfo.point_ids[k])
-            if p >= 0:
+            if p >= 0 and mp.alive[p]:
                 mp.erase_observation(kfo, p)
                 changed.add(o)
         for o in changed:

@@ -2,17 +2,22 @@
 
 ``SlamSystem.process(frame)`` runs one frame through depth and tracking and returns a
 ``FrameResult``. Keyframe listeners (the pose graph and loop closing, the semantic map) receive
-``(keyframe, frame, depth_m)`` right after a keyframe is created. No I/O and no viewer here.
+``(keyframe, frame, depth_m)`` after the keyframe's local mapping. In sync mode that is right
+after the keyframe is created, on the caller's thread; in concurrent mode
+(``SlamConfig.concurrent``, ``slam.concurrency``) local mapping and the listeners run on a keyframe
+worker thread while tracking goes on, local BA in a child process. No I/O and no viewer here.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
+
+from slam.concurrency import BundleAdjustProcess, KeyframeWorker, MapLock
 
 from slam.depth import DepthConfig, DepthPredictor, DepthSource, build_depth_source
 from slam.frontend import FrameResult, Frontend, FrontendConfig, Keyframe
@@ -21,7 +26,8 @@ from slam.types import Camera, Frame
 
 log = logging.getLogger(__name__)
 
-KeyframeListener = Callable[[Keyframe, Frame, np.ndarray], None]
+KeyframeListener = Callable[..., None]
+Prepare = Callable[[Keyframe, Frame, np.ndarray | None], Any]
 
 
 class SlamConfig(BaseModel):
@@ -36,6 +42,12 @@ class SlamConfig(BaseModel):
     relocalization: RelocalizationConfig = RelocalizationConfig()
     """Relocalisation against every keyframe (place recognition + PnP RANSAC) of lost frames and of
     the first frame on a loaded map."""
+    concurrent: bool = False
+    """Local mapping and the keyframe listeners on a worker thread, local BA in a child process
+    (``slam.concurrency``); False (``--sync``) runs everything in order on the caller's thread,
+    deterministic. ``semslam run`` defaults to True."""
+    queue_keyframes: int = Field(2, ge=1)
+    """Concurrent mode: keyframes waiting for the worker before tracking waits (back-pressure)."""
 
 
 class SlamSystem:
@@ -47,22 +59,48 @@ class SlamSystem:
         self.depth_source = depth_source or build_depth_source(cfg.depth, camera, predictor)
         kind = "none" if cfg.depth.source == "mono" else cfg.depth.source
         self.frontend = Frontend(cfg.frontend, camera, depth_kind=kind)
-        self._listeners: list[KeyframeListener] = []
+        self._listeners: list[tuple[KeyframeListener, Prepare | None]] = []
         self._init_ref_frame: Frame | None = None
         """Monocular: the reference frame of the initialisation, which becomes the first keyframe on success."""
+        self.lock = self.frontend.lock
+        self.worker: KeyframeWorker | None = None
+        self._ba_process: BundleAdjustProcess | None = None
+        self.worker_ms: dict[str, float] = {}
+        """Concurrent mode: ms spent per keyframe step on the worker thread, summed."""
+        if cfg.concurrent:
+            self.lock = self.frontend.lock = MapLock()
+            self.frontend.defer_mapping = True
+            self.worker = KeyframeWorker("keyframe-worker", cfg.queue_keyframes)
+            self.frontend.mapping_busy = lambda: self.worker.pending > 0
+            if cfg.frontend.mapping.ba.enabled:
+                self._ba_process = BundleAdjustProcess()
+                self.frontend.mapper.solve = self._solve_released
 
-    def add_keyframe_listener(self, fn: KeyframeListener) -> None:
-        """Call ``fn(keyframe, frame, depth_m)`` after each new keyframe (depth_m None in monocular mode)."""
-        self._listeners.append(fn)
+    def add_keyframe_listener(self, fn: KeyframeListener, prepare: Prepare | None = None) -> None:
+        """Call ``fn(keyframe, frame, depth_m)`` after each new keyframe (depth_m None in monocular mode).
+
+        ``prepare(keyframe, frame, depth_m)``, when given, is the listener's part that needs no map
+        (a detector's forward pass): it runs first, without the map lock, and ``fn`` then gets its
+        result as a fourth argument.
+        """
+        self._listeners.append((fn, prepare))
 
     @property
     def keyframes(self) -> list[Keyframe]:
         return self.frontend.keyframes
 
-    def process(self, frame: Frame) -> tuple[FrameResult, np.ndarray]:
-        """Depth + tracking for one frame. Returns the result and the validated depth_m (H, W) float32 (None: mono)."""
+    @property
+    def concurrent(self) -> bool:
+        return self.worker is not None
+
+    def process(self, frame: Frame, depth: np.ndarray | None | bool = False) -> tuple[FrameResult, np.ndarray]:
+        """Depth + tracking for one frame. Returns the result and the validated depth_m (H, W) float32 (None: mono).
+
+        ``depth``: the frame's depth when the caller computed it already (a prefetch thread), else False.
+        """
         t0 = time.perf_counter()
-        depth = self.depth_source.depth(frame)
+        if depth is False:
+            depth = self.depth_source.depth(frame)
         t_depth = (time.perf_counter() - t0) * 1000.0
         result = self.frontend.track(frame.index, frame.timestamp_s, frame.rgb, depth)
         result.timings_ms = {"depth": t_depth, **result.timings_ms}
@@ -71,17 +109,85 @@ class SlamSystem:
             self._init_ref_frame = frame
         if result.init_reference is not None:
             ref_frame, self._init_ref_frame = self._init_ref_frame, None
-            self._notify(self.frontend.keyframes[result.keyframe_id - 1], ref_frame, None, result)
+            self._keyframe(self.frontend.keyframes[result.keyframe_id - 1], ref_frame, None, result)
         if result.keyframe_id is not None:
             kf = self.frontend.keyframes[result.keyframe_id]
             # Listeners see depth in the map's current scale (a Sim(3) correction rescales it).
             depth_kf = depth if depth is None or self.frontend.depth_scale == 1.0 else depth * np.float32(self.frontend.depth_scale)
-            self._notify(kf, frame, depth_kf, result)
+            self._keyframe(kf, frame, depth_kf, result)
         return result, depth
 
-    def _notify(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None, result: FrameResult) -> None:
-        for fn in self._listeners:
+    def _keyframe(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None, result: FrameResult) -> None:
+        if self.worker is None:
+            self._notify(kf, frame, depth_m, result.timings_ms)
+            return
+        t0 = time.perf_counter()
+        self.worker.submit(self._keyframe_task, kf, frame, depth_m)
+        result.timings_ms["queue_wait"] = (time.perf_counter() - t0) * 1000.0
+
+    def _keyframe_task(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None) -> None:
+        """The keyframe worker's job: local mapping of ``kf`` (if still pending), then its listeners."""
+        times = self.worker_ms
+        prepared = []
+        for fn, prep in self._listeners:
             t1 = time.perf_counter()
-            fn(kf, frame, depth_m)
-            name = getattr(fn, "__qualname__", "listener").split(".")[0].lower()
-            result.timings_ms[name] = result.timings_ms.get(name, 0.0) + (time.perf_counter() - t1) * 1000.0
+            prepared.append(None if prep is None else prep(kf, frame, depth_m))
+            _add(times, _name(fn) + "_prepare", t1)
+        with self.lock:
+            fe = self.frontend
+            if kf.id in fe.pending_mapping:
+                t1 = time.perf_counter()
+                fe.map_keyframe(kf.id, frame.rgb)
+                fe.pending_mapping.remove(kf.id)
+                _add(times, "mapping", t1)
+                self.lock.pause()  # a frame waiting to be tracked goes first
+            self._notify(kf, frame, depth_m, times, prepared)
+
+    def _solve_released(self, *args):
+        """Local BA in the child process, the map lock released meanwhile (tracking goes on)."""
+        with self.lock.released():
+            t1 = time.perf_counter()
+            res = self._ba_process.solve(*args)
+            _add(self.worker_ms, "ba_wait", t1)
+        return res
+
+    def _notify(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None, timings: dict[str, float],
+                prepared: list | None = None) -> None:
+        for i, (fn, prep) in enumerate(self._listeners):
+            t1 = time.perf_counter()
+            if prep is None:
+                fn(kf, frame, depth_m)
+            else:
+                fn(kf, frame, depth_m, None if prepared is None else prepared[i])
+            _add(timings, _name(fn), t1)
+
+    def drain(self) -> None:
+        """Concurrent mode: wait until the worker has mapped and dispatched every keyframe so far."""
+        if self.worker is not None:
+            self.worker.drain()
+
+    def close(self) -> None:
+        """Stop the worker (after its queued keyframes) and the BA process; the system stays readable."""
+        if self.worker is not None:
+            try:
+                self.worker.drain()
+            finally:
+                self.worker.close()
+                if self._ba_process is not None:
+                    self._ba_process.close()
+
+    def concurrency_summary(self) -> dict:
+        """``metrics.json``'s ``concurrency``: the mode, keyframes through the worker (none dropped), waits."""
+        if self.worker is None:
+            return {"mode": "sync"}
+        return {"mode": "concurrent", **self.worker.stats(), "pending": self.worker.pending,
+                "map_lock_wait_ms": round(self.lock.wait_ms, 1),
+                "worker_ms": {k: round(v, 1) for k, v in self.worker_ms.items()}}
+
+
+def _name(fn) -> str:
+    return getattr(fn, "__qualname__", "listener").split(".")[0].lower()
+
+
+def _add(d: dict[str, float], key: str, t1: float) -> None:
+    d[key] = d.get(key, 0.0) + (time.perf_counter() - t1) * 1000.0
