@@ -104,7 +104,9 @@ def run_case(cfg) -> dict:
         out["p99_ms_last_1000"] = float(np.percentile(last, 99))
         out["p99_growth"] = out["p99_ms_last_1000"] / out["p99_ms_frames_500_1500"]
         if p.system.worker is not None:
-            kf_ms = np.asarray(p.system.worker.task_ms)
+            # The keyframe's work off the tracking thread: its local mapping plus its listeners.
+            w, li = p.system.worker.task_ms, p.system.listener_worker.task_ms
+            kf_ms = np.asarray(w[:len(li)]) + np.asarray(li[:len(w)])
         else:
             kf_frames = {kf.frame_index for kf in p.system.keyframes}
             kf_ms = np.asarray([t for t, (i, _, _) in zip(lat, p.trajectory) if i in kf_frames])

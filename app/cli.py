@@ -95,7 +95,7 @@ def _print_summary(summary) -> None:
     lat = (summary.metrics or {}).get("latency_ms")
     t.add_row("fps", f"{summary.fps:.1f}" + (f" (frame time p50 {lat['p50']:.0f} ms, p99 {lat['p99']:.0f} ms)" if lat else "")
               + ("; sync" if conc.get("mode") == "sync" else
-                 f"; concurrent: {conc['done']}/{conc['submitted']} keyframes through the worker, {conc['dropped']} dropped" if conc else ""))
+                 f"; concurrent: {conc['done']}/{conc['submitted']} keyframes through the workers, {conc['dropped']} dropped" if conc else ""))
     lp = (summary.metrics or {}).get("loops")
     if lp:
         t.add_row("loops", f"{lp['loops_accepted']} accepted / {lp['loops_rejected']} rejected of {lp['loops_proposed']} proposals")
@@ -174,7 +174,7 @@ def run(
     serve: bool = typer.Option(False, "--serve", help=SERVE_HELP),
     map_: Optional[Path] = typer.Option(None, "--map", help="Start from this saved map (map.npz or its results folder) and keep mapping it."),
     localize: bool = typer.Option(False, "--localize", help="With --map: localisation only (no new keyframes or points)."),
-    sync: bool = typer.Option(False, "--sync", help="Run tracking, local mapping, the semantic map and loop closing in order on one thread (deterministic; default: keyframe work on a worker thread, local BA in a child process)."),
+    sync: bool = typer.Option(False, "--sync", help="Run tracking, local mapping, the semantic map and loop closing in order on one thread (deterministic; default: local mapping and the keyframe listeners on worker threads, local BA in a child process)."),
 ) -> None:
     """Run SLAM on a dataset and write a results folder (with its map.npz)."""
     from app.config import load_config
@@ -213,7 +213,7 @@ def demo(
     viz: bool = typer.Option(False, "--viz/--no-viz", help=VIZ_HELP),
     rrd: Optional[Path] = typer.Option(None, "--rrd", help=RRD_HELP),
     serve: bool = typer.Option(False, "--serve", help=SERVE_HELP),
-    sync: bool = typer.Option(False, "--sync", help="Run tracking, local mapping, the semantic map and loop closing in order on one thread (deterministic; default: keyframe work on a worker thread, local BA in a child process)."),
+    sync: bool = typer.Option(False, "--sync", help="Run tracking, local mapping, the semantic map and loop closing in order on one thread (deterministic; default: local mapping and the keyframe listeners on worker threads, local BA in a child process)."),
 ) -> None:
     """The whole pipeline on the built-in synthetic room loop (sensor depth = exact synthetic depth)."""
     from app.config import load_config

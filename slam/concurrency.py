@@ -159,6 +159,10 @@ class KeyframeWorker:
                 "dropped": 0 if self._error is None else self.n_submitted - self.n_done,
                 "max_queue": self.max_queue, "submit_wait_ms": round(self.wait_ms, 1), "busy_ms": round(self.busy_ms, 1)}
 
+    def raise_error(self) -> None:
+        """Re-raise a task's error here (the caller's thread), if one happened."""
+        self._raise()
+
     def _raise(self) -> None:
         if self._error is not None:
             err, self._error = self._error, None

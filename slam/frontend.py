@@ -188,6 +188,8 @@ class Frontend:
         """Concurrent mode: True while the keyframe worker has keyframes to do. Like ORB-SLAM's
         ``NeedNewKeyFrame``, a busy local mapping gets a new keyframe only when tracking weakens."""
         self.n_keyframes_deferred = 0
+        self.before_map_access: Callable[[], None] | None = None
+        """Concurrent mode: called after feature extraction, before the map is read (waits for local mapping)."""
         self._reloc_prev: dict[int, int] = {}
 
     # ----------------------------------------------------------------- per frame
@@ -202,6 +204,10 @@ class Frontend:
             depth_m = depth_m * np.float32(self.depth_scale)
         feats = extract_features(self.extractor, rgb, depth_m, self.camera)
         timings["features"] = _ms(t0)
+        if self.before_map_access is not None:
+            t0 = time.perf_counter()
+            self.before_map_access()
+            timings["wait_mapping"] = _ms(t0)
         with self.lock:
             return self._track(index, timestamp_s, rgb, feats, timings)
 

@@ -47,7 +47,12 @@ class SlamConfig(BaseModel):
     (``slam.concurrency``); False (``--sync``) runs everything in order on the caller's thread,
     deterministic. ``semslam run`` defaults to True."""
     queue_keyframes: int = Field(2, ge=1)
-    """Concurrent mode: keyframes waiting for the worker before tracking waits (back-pressure)."""
+    """Concurrent mode: keyframes queued for each worker before its feeder waits (back-pressure)."""
+    max_unmapped_keyframes: int | None = Field(None, ge=0)
+    """Concurrent mode: keyframes that may still wait for local mapping when the next frame is
+    tracked. None: 0 for learned depth and monocular (tracking on unrefined points of a learned
+    depth map drifts: KITTI 07 ATE Sim(3) 0.39 m went to 0.8-2.0 m with 2), else ``queue_keyframes``
+    (metric depth makes good points at once)."""
 
 
 class SlamSystem:
@@ -64,14 +69,22 @@ class SlamSystem:
         """Monocular: the reference frame of the initialisation, which becomes the first keyframe on success."""
         self.lock = self.frontend.lock
         self.worker: KeyframeWorker | None = None
+        """Concurrent mode: the local-mapping thread (ORB-SLAM's LocalMapping)."""
+        self.listener_worker: KeyframeWorker | None = None
+        """Concurrent mode: the thread of the keyframe listeners (semantic map; pose graph and loop closing)."""
         self._ba_process: BundleAdjustProcess | None = None
         self.worker_ms: dict[str, float] = {}
-        """Concurrent mode: ms spent per keyframe step on the worker thread, summed."""
+        """Concurrent mode: ms spent per keyframe step on the worker threads, summed."""
+        self.max_unmapped = 0
         if cfg.concurrent:
             self.lock = self.frontend.lock = MapLock()
             self.frontend.defer_mapping = True
-            self.worker = KeyframeWorker("keyframe-worker", cfg.queue_keyframes)
+            self.worker = KeyframeWorker("local-mapping", cfg.queue_keyframes)
+            self.listener_worker = KeyframeWorker("keyframe-listeners", cfg.queue_keyframes)
             self.frontend.mapping_busy = lambda: self.worker.pending > 0
+            lag = cfg.max_unmapped_keyframes
+            self.max_unmapped = lag if lag is not None else (0 if cfg.depth.source in ("net", "mono") else cfg.queue_keyframes)
+            self.frontend.before_map_access = self._wait_for_mapping
             if cfg.frontend.mapping.ba.enabled:
                 self._ba_process = BundleAdjustProcess()
                 self.frontend.mapper.solve = self._solve_released
@@ -122,11 +135,22 @@ class SlamSystem:
             self._notify(kf, frame, depth_m, result.timings_ms)
             return
         t0 = time.perf_counter()
-        self.worker.submit(self._keyframe_task, kf, frame, depth_m)
+        self.worker.submit(self._mapping_task, kf, frame, depth_m)
         result.timings_ms["queue_wait"] = (time.perf_counter() - t0) * 1000.0
 
-    def _keyframe_task(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None) -> None:
-        """The keyframe worker's job: local mapping of ``kf`` (if still pending), then its listeners."""
+    def _mapping_task(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None) -> None:
+        """The local-mapping thread's job: map ``kf`` (if still pending), then hand it to the listeners' thread."""
+        with self.lock:
+            fe = self.frontend
+            if kf.id in fe.pending_mapping:
+                t1 = time.perf_counter()
+                fe.map_keyframe(kf.id, frame.rgb)
+                fe.pending_mapping.remove(kf.id)
+                _add(self.worker_ms, "mapping", t1)
+        self.listener_worker.submit(self._listener_task, kf, frame, depth_m)
+
+    def _listener_task(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None) -> None:
+        """The listeners' thread's job: each listener's lock-free part, then the listeners under the map lock."""
         times = self.worker_ms
         prepared = []
         for fn, prep in self._listeners:
@@ -134,14 +158,19 @@ class SlamSystem:
             prepared.append(None if prep is None else prep(kf, frame, depth_m))
             _add(times, _name(fn) + "_prepare", t1)
         with self.lock:
-            fe = self.frontend
-            if kf.id in fe.pending_mapping:
-                t1 = time.perf_counter()
-                fe.map_keyframe(kf.id, frame.rgb)
-                fe.pending_mapping.remove(kf.id)
-                _add(times, "mapping", t1)
-                self.lock.pause()  # a frame waiting to be tracked goes first
             self._notify(kf, frame, depth_m, times, prepared)
+
+    def _wait_for_mapping(self) -> None:
+        """Before a frame touches the map: at most ``max_unmapped`` keyframes may still wait for local mapping."""
+        fe, w = self.frontend, self.worker
+        if len(fe.pending_mapping) <= self.max_unmapped:
+            return
+        t1 = time.perf_counter()
+        while len(fe.pending_mapping) > self.max_unmapped and w.pending > 0:
+            w.raise_error()
+            time.sleep(0.0005)
+        w.raise_error()
+        _add(self.worker_ms, "tracker_waited_for_mapping", t1)
 
     def _solve_released(self, *args):
         """Local BA in the child process, the map lock released meanwhile (tracking goes on)."""
@@ -162,26 +191,31 @@ class SlamSystem:
             _add(timings, _name(fn), t1)
 
     def drain(self) -> None:
-        """Concurrent mode: wait until the worker has mapped and dispatched every keyframe so far."""
+        """Concurrent mode: wait until every keyframe so far is mapped and through its listeners."""
         if self.worker is not None:
             self.worker.drain()
+            self.listener_worker.drain()
 
     def close(self) -> None:
-        """Stop the worker (after its queued keyframes) and the BA process; the system stays readable."""
+        """Stop the workers (after their queued keyframes) and the BA process; the system stays readable."""
         if self.worker is not None:
             try:
-                self.worker.drain()
+                self.drain()
             finally:
                 self.worker.close()
+                self.listener_worker.close()
                 if self._ba_process is not None:
                     self._ba_process.close()
 
     def concurrency_summary(self) -> dict:
-        """``metrics.json``'s ``concurrency``: the mode, keyframes through the worker (none dropped), waits."""
+        """``metrics.json``'s ``concurrency``: the mode, keyframes through each worker (none dropped), waits."""
         if self.worker is None:
             return {"mode": "sync"}
-        return {"mode": "concurrent", **self.worker.stats(), "pending": self.worker.pending,
-                "map_lock_wait_ms": round(self.lock.wait_ms, 1),
+        m, li = self.worker.stats(), self.listener_worker.stats()
+        return {"mode": "concurrent", "submitted": m["submitted"], "done": min(m["done"], li["done"]),
+                "dropped": m["dropped"] + li["dropped"], "max_unmapped_keyframes": self.max_unmapped,
+                "keyframes_deferred": self.frontend.n_keyframes_deferred,
+                "local_mapping": m, "listeners": li, "map_lock_wait_ms": round(self.lock.wait_ms, 1),
                 "worker_ms": {k: round(v, 1) for k, v in self.worker_ms.items()}}
 
 
