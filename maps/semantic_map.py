@@ -123,6 +123,8 @@ class SemanticMap:
         self._det_cut: list[tuple[bool, bool]] = []  # (bottom, top) image border cuts each detection
         self._objects = ObjectMap(cfg.objects)
         self._dirty = False
+        self._version = 0
+        self._objects_cache: tuple | None = None
         self.timings_ms: dict[str, list[float]] = {"detect": [], "fusion": []}
 
     # ----------------------------------------------------------------- wiring
@@ -220,11 +222,13 @@ class SemanticMap:
         self._evidence[pid[bg_seen], 0] += cfg.background_nats
         self._evidence[pid[bg_rej], 0] += cfg.depth_rejected_nats
         self._dirty = True
+        self._version += 1
         self.timings_ms["fusion"].append((time.perf_counter() - t0) * 1000.0)
 
     def on_correction(self) -> None:
         """Poses were corrected: recluster from the moved points when next asked (boxes always use current positions)."""
         self._dirty = True
+        self._version += 1
 
     # ----------------------------------------------------------------- queries
     def _grow(self, n: int) -> None:
@@ -267,9 +271,21 @@ class SemanticMap:
 
     @property
     def objects(self) -> list[ObjectInstance]:
-        """Current object instances, boxes from the current point positions."""
+        """Current object instances, boxes from the current point positions.
+
+        Cached until the labels, the keyframes (local BA moves points at each) or a correction
+        change: the writer, the viewer and the summary ask for them many times per keyframe.
+        """
         if self.map_points is None:
             return []
+        key = (self._version, len(self.keyframes or ()), len(self._evidence))
+        if self._objects_cache is not None and self._objects_cache[0] == key:
+            return self._objects_cache[1]
+        out = self._compute_objects()
+        self._objects_cache = (key, out)
+        return out
+
+    def _compute_objects(self) -> list[ObjectInstance]:
         self._recluster()
         xyz = self.map_points.xyz[: len(self._evidence)]
         background = xyz[self._usable() & (self.point_labels == 0)]
@@ -392,6 +408,7 @@ class SemanticMap:
                 np.array([index[d["class"]] for d in dets], np.int64), np.array([d["score"] for d in dets], np.float32),
                 names, source=meta.get("detector", ""))
         self._dirty = True
+        self._version += 1
 
     # ----------------------------------------------------------------- output
     def write(self, result_dir: str | Path) -> None:

@@ -651,11 +651,19 @@ class Frontend:
             if s != 1.0:
                 kf.features.depth_m *= np.float32(s)
                 kf.features.xyz_cam *= s
+        # Every point moves with its reference keyframe: one gather over the map, not a scan of
+        # the map per corrected keyframe (that was O(keyframes x points) per loop closure).
         mp = self.map
+        n = len(mp)
+        D_all = np.zeros((len(self.keyframes), 4, 4))
+        has = np.zeros(len(self.keyframes), bool)
         for kf_id, D in deltas.items():
-            sel = mp.ref_kf == kf_id
-            if sel.any():
-                mp.xyz[sel] = transform(D, mp.xyz[sel])
+            D_all[kf_id], has[kf_id] = D, True
+        ref = mp.ref_kf[:n]
+        sel = np.nonzero((ref >= 0) & has[np.clip(ref, 0, None)])[0]
+        if len(sel):
+            D = D_all[ref[sel]]
+            mp.xyz[sel] = np.einsum("nij,nj->ni", D[:, :3, :3], mp.xyz[sel]) + D[:, :3, 3]
         last = self.keyframes[-1].id
         if last in deltas and self._T_last is not None:
             s = scales.get(last, 1.0)

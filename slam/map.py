@@ -37,6 +37,9 @@ class Keyframe:
     map_id: int = 0
 
 
+_FIELDS = ("xyz", "desc", "normal", "weight", "ref_kf", "last_kf", "n_visible", "n_found", "alive", "color")
+
+
 class MapPoints:
     """Struct of arrays for all map points; grows at keyframes, never shrinks (dead points are flagged).
 
@@ -70,19 +73,27 @@ class MapPoints:
         return int(self.alive.sum())
 
     def add(self, xyz: np.ndarray, desc: np.ndarray, weight: np.ndarray, kf_id: int, color: np.ndarray) -> np.ndarray:
-        """Append points (without observations: see ``add_observation``); returns their ids (K,) int64."""
+        """Append points (without observations: see ``add_observation``); returns their ids (K,) int64.
+
+        The arrays are views of buffers that grow by doubling, so adding a keyframe's points costs
+        what they are, not a copy of the whole map (a long run adds ~1000 points to ~10^5 per keyframe).
+        """
         k = len(xyz)
-        ids = np.arange(len(self), len(self) + k, dtype=np.int64)
-        self.xyz = np.concatenate([self.xyz, xyz])
-        self.desc = np.concatenate([self.desc, desc])
-        self.normal = np.concatenate([self.normal, np.zeros((k, 3))])
-        self.weight = np.concatenate([self.weight, weight])
-        self.ref_kf = np.concatenate([self.ref_kf, np.full(k, kf_id, np.int64)])
-        self.last_kf = np.concatenate([self.last_kf, np.full(k, kf_id, np.int64)])
-        self.n_visible = np.concatenate([self.n_visible, np.ones(k, np.int64)])
-        self.n_found = np.concatenate([self.n_found, np.ones(k, np.int64)])
-        self.alive = np.concatenate([self.alive, np.ones(k, bool)])
-        self.color = np.concatenate([self.color, color.astype(np.uint8)])
+        n = len(self)
+        ids = np.arange(n, n + k, dtype=np.int64)
+        new = {"xyz": xyz, "desc": desc, "normal": 0.0, "weight": weight, "ref_kf": kf_id, "last_kf": kf_id,
+               "n_visible": 1, "n_found": 1, "alive": True, "color": color}
+        buf = getattr(self, "_buf", None)
+        if buf is None or n + k > len(buf["xyz"]) or any(getattr(self, f).base is not buf[f] for f in _FIELDS if n):
+            cap = max(1024, 2 * (n + k))
+            old = {f: getattr(self, f) for f in _FIELDS}
+            buf = {f: np.empty((cap,) + a.shape[1:], a.dtype) for f, a in old.items()}
+            for f, a in old.items():
+                buf[f][:n] = a
+            self._buf = buf
+        for f in _FIELDS:
+            buf[f][n:n + k] = new[f]
+            setattr(self, f, buf[f][:n + k])
         self.obs.extend({} for _ in range(k))
         return ids
 
