@@ -1,0 +1,152 @@
+"""Concurrency (``slam.concurrency``): --sync is deterministic, the concurrent mode loses no keyframe,
+a worker's error or a Ctrl-C still leaves a readable result, and the BA process solves as in-process BA."""
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from app.config import load_config
+from app.pipeline import Pipeline
+from slam.bundle_adjustment import BundleAdjustmentConfig, bundle_adjust
+from slam.concurrency import BundleAdjustProcess, KeyframeWorker, MapLock, Prefetcher, WorkerError
+from slam.metrics import read_tum
+
+
+def _cfg(tmp_path, concurrent: bool, n_frames: int = 60, **over):
+    base = {"dataset": {"loader": "synthetic", "options": {"n_frames": n_frames, "width": 320, "height": 240}},
+            "slam": {"depth": {"source": "sensor"}, "concurrent": concurrent},
+            "detector": {"name": "oracle"}, "output": {"out_dir": str(tmp_path), "plots": False}}
+    base.update(over)
+    return load_config(None, base)
+
+
+def test_sync_runs_are_identical(tmp_path):
+    """--sync: two runs of the same frames give bit-identical poses and the same map."""
+    runs = [Pipeline(_cfg(tmp_path / str(k), False)).run(progress=False) for k in range(2)]
+    (t0, P0), (t1, P1) = (read_tum(r.run_dir / "poses_tum.txt") for r in runs)
+    assert np.array_equal(P0, P1) and np.array_equal(t0, t1)
+    assert runs[0].n_keyframes == runs[1].n_keyframes and runs[0].n_map_points == runs[1].n_map_points
+    m = json.loads((runs[0].run_dir / "metrics.json").read_text())
+    assert m["concurrency"] == {"mode": "sync"}
+
+
+def test_concurrent_run_maps_and_dispatches_every_keyframe(tmp_path):
+    """Every keyframe goes through local mapping and every listener once, none dropped; the
+    trajectory is as good as the sync run's (same frames)."""
+    cfg = _cfg(tmp_path / "c", True)
+    p = Pipeline(cfg)
+    seen = []
+    p.system.add_keyframe_listener(lambda kf, frame, depth: seen.append(kf.id))
+    s = p.run(progress=False)
+    assert s.status == "finished"
+    c = s.metrics["concurrency"]
+    assert c["mode"] == "concurrent" and c["dropped"] == 0
+    assert c["submitted"] == c["done"] == s.n_keyframes == c["local_mapping"]["done"] == c["listeners"]["done"]
+    assert sorted(seen) == list(range(s.n_keyframes)) and not p.system.frontend.pending_mapping
+    assert p.semantic.summary()["keyframes"] == s.n_keyframes
+    ate_c = s.metrics["trajectory"]["ate_se3"]["rmse"]
+    ate_s = Pipeline(_cfg(tmp_path / "s", False)).run(progress=False).metrics["trajectory"]["ate_se3"]["rmse"]
+    assert ate_c < max(1.5 * ate_s, 0.01), (ate_c, ate_s)
+
+
+def test_worker_error_is_a_crash_with_one_line(tmp_path):
+    """A keyframe listener that raises on the worker thread stops the run as crashed, with the error named."""
+    p = Pipeline(_cfg(tmp_path, True, n_frames=40))
+
+    def broken(kf, frame, depth):
+        if kf.id == 2:
+            raise ValueError("listener broke on keyframe 2")
+
+    p.system.add_keyframe_listener(broken)
+    with pytest.raises(WorkerError, match="listener broke on keyframe 2"):
+        p.run(progress=False)
+    m = json.loads((next(tmp_path.rglob("metrics.json"))).read_text())
+    assert m["status"] == "crashed" and "listener broke on keyframe 2" in m["error"]
+    assert len(read_tum(next(tmp_path.rglob("poses_tum.txt")))[0]) == m["frames"] > 0
+
+
+def test_ctrl_c_in_concurrent_mode_maps_what_was_tracked(tmp_path):
+    """Ctrl-C stops after the current frame; the queued keyframes are still mapped and written."""
+
+    class _Interrupt:
+        def start(self, camera, gt):
+            pass
+
+        def update(self, frame, result, depth, state):
+            if frame.index == 25:
+                raise KeyboardInterrupt
+
+        def close(self):
+            pass
+
+    s = Pipeline(_cfg(tmp_path, True), viewer=_Interrupt()).run(progress=False)
+    assert s.status == "interrupted" and s.n_frames == 26
+    m = json.loads((s.run_dir / "metrics.json").read_text())
+    c = m["concurrency"]
+    assert c["done"] == c["submitted"] == m["keyframes"] and c["dropped"] == 0
+    assert len(read_tum(s.run_dir / "poses_tum.txt")[0]) == 26
+    assert np.load(s.run_dir / "map_points.npz")["xyz"].shape[0] > 0
+
+
+def test_keyframe_worker_back_pressure_order_and_errors():
+    w = KeyframeWorker("test", maxsize=1)
+    gate, out = threading.Event(), []
+    w.submit(gate.wait)
+    w.submit(out.append, 1)
+    t0 = time.perf_counter()
+    threading.Timer(0.3, gate.set).start()
+    w.submit(out.append, 2)  # the queue is full: waits for the gate
+    assert time.perf_counter() - t0 > 0.2
+    w.drain()
+    assert out == [1, 2] and w.stats()["done"] == 3 and w.stats()["dropped"] == 0
+    w.submit(lambda: 1 / 0)
+    with pytest.raises(WorkerError, match="ZeroDivisionError"):
+        w.drain()
+    w.close()
+
+
+def test_map_lock_pause_hands_over_to_a_waiter():
+    lock, order = MapLock(), []
+
+    def other():
+        with lock:
+            order.append("other")
+
+    with lock:
+        t = threading.Thread(target=other)
+        t.start()
+        time.sleep(0.05)
+        lock.pause()  # the waiting thread goes first
+        order.append("owner")
+    t.join()
+    assert order == ["other", "owner"] and lock.wait_ms > 0
+
+
+def test_prefetcher_yields_in_order_and_raises_at_the_bad_index():
+    got = []
+    with pytest.raises(ValueError, match="frame 3"):
+        for i, item, ms in Prefetcher(lambda i: i * 10 if i != 3 else (_ for _ in ()).throw(ValueError("frame 3")), range(6)):
+            got.append((i, item))
+    assert got == [(0, 0), (1, 10), (2, 20)]
+
+
+def test_bundle_adjust_process_matches_in_process():
+    """The child process solves the same problem to the same numbers as bundle_adjust here."""
+    from test_bundle_adjustment import BASELINE as baseline, K, _perturb, _scene  # a small noisy window
+
+    gt, pts, pb, rng = _scene()
+    pb.poses = {k: (T if k == 0 else _perturb(T, rng, 1.0, 0.05)) for k, T in gt.items()}
+    pb.points = pts + rng.normal(size=pts.shape) * 0.1
+    cfg = BundleAdjustmentConfig(iterations=5)
+    here = bundle_adjust(pb, K, baseline, cfg)
+    proc = BundleAdjustProcess()
+    try:
+        there = proc.solve(pb, K, baseline, cfg)
+    finally:
+        proc.close()
+    assert np.allclose(here.points, there.points, atol=1e-9)
+    assert all(np.allclose(here.poses[k], there.poses[k], atol=1e-9) for k in here.poses)
+    assert np.array_equal(here.inlier, there.inlier) and here.chi2_after < 0.5 * here.chi2_before
