@@ -370,7 +370,7 @@ class Pipeline:
                     # The frame's time on the tracking thread, from the end of the previous frame (so
                     # it includes waiting for the prefetched frame); its mean is 1 / fps.
                     total, t_end = (time.perf_counter() - t_end) * 1000.0, time.perf_counter()
-                    if t_depth is None:
+                    if not self.system.concurrent:
                         total = (t_end - t0) * 1000.0 + t_load  # sync: load, depth and tracking in turn
                     for k, v in {"load": t_load, **result.timings_ms, "output": t_out, "total": total}.items():
                         totals[k] = totals.get(k, 0.0) + v
@@ -414,6 +414,8 @@ class Pipeline:
 
         def load(i):
             frame = ds[i]
+            if self.system.keyframe_depth_only:
+                return frame, False, None  # depth on keyframes only, by the tracker
             t0 = time.perf_counter()
             depth = source.depth(frame)
             return frame, depth, (time.perf_counter() - t0) * 1000.0

@@ -63,6 +63,10 @@ class DepthConfig(BaseModel):
     """``auto`` on a dataset with neither depth nor stereo (and no ``weights``) picks the shipped network
     instead of mono. Off: on KITTI 07 frames 0-159 the shipped network tracked worse than mono
     (ATE Sim(3) 0.60 m at scale 1.36 against 0.40 m; weights/MODEL_CARD.md)."""
+    net_keyframes_only: bool = False
+    """``source: net``: run the network only on frames that become keyframes (and the first one);
+    frames between them track on reprojection against the map, without a depth term (Issue 13:
+    the network is the costliest step per frame)."""
     sgbm_num_disparities: int = Field(128, ge=16, multiple_of=16)
     """SGBM disparity search range in pixels (a multiple of 16)."""
     sgbm_block_size: int = Field(11, ge=3)

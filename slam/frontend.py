@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from slam.concurrency import MapLock
-from slam.features import FeatureConfig, Features, OrbExtractor, extract_features, hamming, select_matches
+from slam.features import FeatureConfig, Features, OrbExtractor, backproject, extract_features, hamming, select_matches
 from slam.initializer import InitializerConfig, TwoViewInitializer
 from slam.geometry import T_to_rvec_tvec, inv_se3, project, rotation_angle_deg, rvec_tvec_to_T, transform
 from slam.local_mapping import DepthKind, LocalMapper, LocalMappingConfig
@@ -188,18 +188,27 @@ class Frontend:
         """Concurrent mode: True while the keyframe worker has keyframes to do. Like ORB-SLAM's
         ``NeedNewKeyFrame``, a busy local mapping gets a new keyframe only when tracking weakens."""
         self.n_keyframes_deferred = 0
+        self._depth_fn: Callable[[], np.ndarray] | None = None
+        self.lazy_depth: np.ndarray | None = None
+        """The depth map the frame's depth function gave (None: not called; the frame needed none)."""
         self.before_map_access: Callable[[], None] | None = None
         """Concurrent mode: called after feature extraction, before the map is read (waits for local mapping)."""
         self._reloc_prev: dict[int, int] = {}
 
     # ----------------------------------------------------------------- per frame
-    def track(self, index: int, timestamp_s: float, rgb: np.ndarray, depth_m: np.ndarray | None) -> FrameResult:
+    def track(self, index: int, timestamp_s: float, rgb: np.ndarray,
+              depth_m: np.ndarray | Callable[[], np.ndarray] | None) -> FrameResult:
         """Track one frame.
 
-        rgb: (H, W, 3) uint8. depth_m: (H, W) float32 metres (0 = invalid), validated by the depth source.
+        rgb: (H, W, 3) uint8. depth_m: (H, W) float32 metres (0 = invalid), validated by the depth
+        source; or a function giving it, called only if the frame starts a map or becomes a
+        keyframe (the other frames track without a depth term; ``lazy_depth`` keeps what it gave).
         """
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
+        self._depth_fn, self.lazy_depth = (depth_m, None) if callable(depth_m) else (None, None)
+        if self._depth_fn is not None:
+            depth_m = None
         if depth_m is not None and self.depth_scale != 1.0:
             depth_m = depth_m * np.float32(self.depth_scale)
         feats = extract_features(self.extractor, rgb, depth_m, self.camera)
@@ -273,6 +282,7 @@ class Frontend:
         if self.localize_only:
             self._follow_reference(matches.pt)
         elif self._need_keyframe(T_world_cam, len(matches)):
+            self._lazy_depth(feats, timings)
             frame.keyframe_id = self._insert_keyframe(index, timestamp_s, rgb, feats, T_world_cam, matches)
         timings["mapping"] = _ms(t0)
         return frame
@@ -445,7 +455,24 @@ class Frontend:
         return FrameResult(index, timestamp_s, T_pred, "LOST", 0, 0, feats.uv, np.zeros(len(feats), bool), timings_ms=timings)
 
     # ----------------------------------------------------------------- mapping
+    def _lazy_depth(self, feats: Features, timings: dict) -> None:
+        """Fill the keypoint depths of ``feats`` from the frame's depth function (when ``track`` got one)."""
+        if self._depth_fn is None or self.lazy_depth is not None:
+            return
+        t0 = time.perf_counter()
+        d = self._depth_fn()
+        if self.depth_scale != 1.0:
+            d = d * np.float32(self.depth_scale)
+        self.lazy_depth = d
+        h, w = d.shape
+        ui = np.clip(np.rint(feats.uv_raw[:, 0]).astype(int), 0, w - 1)
+        vi = np.clip(np.rint(feats.uv_raw[:, 1]).astype(int), 0, h - 1)
+        feats.depth_m = d[vi, ui].astype(np.float32)
+        feats.xyz_cam = backproject(feats.uv, feats.depth_m, self.K)
+        timings["depth_keyframe"] = _ms(t0)
+
     def _start_map(self, index, timestamp_s, rgb, feats: Features, T_world_cam, timings, new_map: bool) -> FrameResult:
+        self._lazy_depth(feats, timings)
         if self.mono:
             # No depth: a new map needs two views; this frame becomes the reference.
             log.warning("frame %d: starting a new monocular map after %d lost frames", index, self._lost_count)

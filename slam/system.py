@@ -67,6 +67,8 @@ class SlamSystem:
         self._listeners: list[tuple[KeyframeListener, Prepare | None]] = []
         self._init_ref_frame: Frame | None = None
         """Monocular: the reference frame of the initialisation, which becomes the first keyframe on success."""
+        self.keyframe_depth_only = cfg.depth.source == "net" and cfg.depth.net_keyframes_only
+        """The depth source runs on keyframes only (``DepthConfig.net_keyframes_only``)."""
         self.lock = self.frontend.lock
         self.worker: KeyframeWorker | None = None
         """Concurrent mode: the local-mapping thread (ORB-SLAM's LocalMapping)."""
@@ -112,10 +114,18 @@ class SlamSystem:
         ``depth``: the frame's depth when the caller computed it already (a prefetch thread), else False.
         """
         t0 = time.perf_counter()
-        if depth is False:
+        lazy = depth is False and self.keyframe_depth_only
+        if lazy:
+            depth = lambda: self.depth_source.depth(frame)  # noqa: E731 (called for keyframes only)
+        elif depth is False:
             depth = self.depth_source.depth(frame)
         t_depth = (time.perf_counter() - t0) * 1000.0
         result = self.frontend.track(frame.index, frame.timestamp_s, frame.rgb, depth)
+        if lazy:
+            depth = self.frontend.lazy_depth
+            if depth is not None and self.frontend.depth_scale != 1.0:
+                depth = depth / np.float32(self.frontend.depth_scale)  # as the source gave it (scaled below)
+            t_depth = result.timings_ms.pop("depth_keyframe", 0.0)
         result.timings_ms = {"depth": t_depth, **result.timings_ms}
         if self.frontend.mono and self.frontend.init_reference_index == frame.index:
             # This frame became the initialisation's reference: on success it is the first keyframe.
