@@ -2,8 +2,10 @@
 
 Seed 004 feeds predicted depth to an RGB-D tracker; here every source hands the frontend a dense
 ``depth_m`` (H, W) float32 map in metres with 0 meaning "no valid depth". ``sensor`` takes the
-dataset's depth, ``stereo`` runs OpenCV SGBM on rectified pairs, ``net`` wraps a learned
-``DepthPredictor`` that ``app`` plugs in (slam never imports torch).
+dataset's depth, ``stereo`` runs OpenCV SGBM on rectified pairs (or, with ``stereo_matching:
+sparse``, gives no map and the frontend matches its keypoints in the right image,
+``slam.stereo_sparse``), ``net`` wraps a learned ``DepthPredictor`` that ``app`` plugs in (slam
+never imports torch).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from slam.errors import DepthError
+from slam.stereo_sparse import SparseStereoConfig
 from slam.types import Camera, Frame
 
 log = logging.getLogger(__name__)
@@ -35,8 +38,9 @@ class DepthSource(Protocol):
 
     name: str
 
-    def depth(self, frame: Frame) -> np.ndarray:
-        """depth_m (H, W) float32 metres for ``frame``, 0 where invalid (already validated)."""
+    def depth(self, frame: Frame) -> np.ndarray | None:
+        """depth_m (H, W) float32 metres for ``frame``, 0 where invalid (already validated); None:
+        no dense depth (monocular, sparse stereo)."""
         ...
 
 
@@ -63,6 +67,14 @@ class DepthConfig(BaseModel):
     """``auto`` on a dataset with neither depth nor stereo (and no ``weights``) picks the shipped network
     instead of mono. Off: on KITTI 07 frames 0-159 the shipped network tracked worse than mono
     (ATE Sim(3) 0.60 m at scale 1.36 against 0.40 m; weights/MODEL_CARD.md)."""
+    stereo_matching: Literal["dense", "sparse"] = "dense"
+    """``source: stereo`` only. dense: an SGBM depth map per frame, looked up at the keypoints;
+    sparse: no depth map, each left ORB keypoint is matched to the right image's ORB keypoints with
+    SAD sub-pixel refinement (ORB-SLAM2's stereo frontend, ``slam.stereo_sparse``; on KITTI 06 about
+    60 ms a frame against SGBM's 170-200 ms). Keyframe listeners then get no dense depth (None, as in
+    monocular mode)."""
+    sparse: SparseStereoConfig = SparseStereoConfig()
+    """The sparse stereo matcher (``stereo_matching: sparse``)."""
     sgbm_num_disparities: int = Field(128, ge=16, multiple_of=16)
     """SGBM disparity search range in pixels (a multiple of 16)."""
     sgbm_block_size: int = Field(11, ge=3)
@@ -145,6 +157,23 @@ class StereoDepth:
         return validate_depth(depth, self.cfg.min_depth_m, self.cfg.max_depth_m)
 
 
+class KeypointStereoDepth:
+    """``stereo`` with ``stereo_matching: sparse``: no dense map (``depth`` returns None); the frontend
+    gets keypoint depths from ``slam.stereo_sparse.SparseStereo`` on the frame's right image."""
+
+    name = "stereo"
+
+    def __init__(self, cfg: DepthConfig, camera: Camera):
+        if not camera.baseline_m:
+            raise DepthError("stereo depth needs a stereo camera with a baseline; this dataset has none (use --depth sensor or net)")
+        self.cfg = cfg
+
+    def depth(self, frame: Frame) -> None:
+        if frame.rgb_right is None:
+            raise DepthError(f"frame {frame.index} has no right image; stereo depth needs a rectified pair")
+        return None
+
+
 class NetDepth:
     """Depth predicted by a learned network (seed 004's FCN) from the frame's RGB image."""
 
@@ -199,7 +228,7 @@ def build_depth_source(cfg: DepthConfig, camera: Camera, predictor: DepthPredict
     if cfg.source == "sensor":
         return SensorDepth(cfg)
     if cfg.source == "stereo":
-        return StereoDepth(cfg, camera)
+        return KeypointStereoDepth(cfg, camera) if cfg.stereo_matching == "sparse" else StereoDepth(cfg, camera)
     if predictor is None:
         raise DepthError(
             "--depth net needs a trained depth network: none is available yet (no weights given or the "

@@ -26,7 +26,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from slam.concurrency import MapLock
-from slam.features import FeatureConfig, Features, OrbExtractor, extract_features, hamming, select_matches
+from slam.errors import DepthError
+from slam.features import FeatureConfig, Features, OrbExtractor, backproject, extract_features, hamming, select_matches
 from slam.initializer import InitializerConfig, TwoViewInitializer
 from slam.geometry import T_to_rvec_tvec, inv_se3, project, rotation_angle_deg, rvec_tvec_to_T, transform
 from slam.local_mapping import DepthKind, LocalMapper, LocalMappingConfig
@@ -37,6 +38,10 @@ from slam.types import Camera
 __all__ = ["Frontend", "FrontendConfig", "FrameResult", "Keyframe", "MapPoints"]
 
 log = logging.getLogger(__name__)
+
+
+KeypointDepth = Callable[[np.ndarray, np.ndarray, Features], np.ndarray]
+"""(left_gray (H, W) uint8, right_gray (H, W) uint8, left Features) -> depth_m (N,) float32 metres, 0 = none."""
 
 
 class FrontendConfig(BaseModel):
@@ -133,8 +138,12 @@ class _Matches:
 class Frontend:
     """Depth-fed ORB tracking against a local map (see the module docstring)."""
 
-    def __init__(self, cfg: FrontendConfig, camera: Camera, depth_kind: DepthKind = "sensor"):
+    def __init__(self, cfg: FrontendConfig, camera: Camera, depth_kind: DepthKind = "sensor",
+                 keypoint_depth: KeypointDepth | None = None):
         self.cfg, self.camera = cfg, camera
+        self.keypoint_depth = keypoint_depth
+        """Sparse stereo (``slam.stereo_sparse.SparseStereo.keypoint_depth``): the keypoints' depth
+        comes from the right image given to ``track`` instead of a dense depth map."""
         self.K = camera.K.astype(np.float64)
         self.extractor = OrbExtractor(cfg.features)
         # fx * baseline for the depth residual of pose refinement: the real stereo baseline, else a virtual one.
@@ -193,17 +202,32 @@ class Frontend:
         self._reloc_prev: dict[int, int] = {}
 
     # ----------------------------------------------------------------- per frame
-    def track(self, index: int, timestamp_s: float, rgb: np.ndarray, depth_m: np.ndarray | None) -> FrameResult:
+    def track(self, index: int, timestamp_s: float, rgb: np.ndarray, depth_m: np.ndarray | None,
+              rgb_right: np.ndarray | None = None) -> FrameResult:
         """Track one frame.
 
-        rgb: (H, W, 3) uint8. depth_m: (H, W) float32 metres (0 = invalid), validated by the depth source.
+        rgb: (H, W, 3) uint8. depth_m: (H, W) float32 metres (0 = invalid), validated by the depth
+        source, or None. rgb_right: (H, W, 3) uint8 rectified right image, needed (and only used)
+        with ``keypoint_depth``.
         """
         timings: dict[str, float] = {}
         t0 = time.perf_counter()
-        if depth_m is not None and self.depth_scale != 1.0:
-            depth_m = depth_m * np.float32(self.depth_scale)
-        feats = extract_features(self.extractor, rgb, depth_m, self.camera)
-        timings["features"] = _ms(t0)
+        if self.keypoint_depth is None:
+            if depth_m is not None and self.depth_scale != 1.0:
+                depth_m = depth_m * np.float32(self.depth_scale)
+            feats = extract_features(self.extractor, rgb, depth_m, self.camera)
+            timings["features"] = _ms(t0)
+        else:
+            if rgb_right is None:
+                raise DepthError(f"frame {index} has no right image; sparse stereo depth needs a rectified pair")
+            gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+            feats = extract_features(self.extractor, gray, None, self.camera)
+            timings["features"] = _ms(t0)
+            t0 = time.perf_counter()
+            d = self.keypoint_depth(gray, cv2.cvtColor(rgb_right, cv2.COLOR_RGB2GRAY), feats)
+            feats.depth_m = d * np.float32(self.depth_scale) if self.depth_scale != 1.0 else d
+            feats.xyz_cam = backproject(feats.uv, feats.depth_m, self.K)
+            timings["stereo"] = _ms(t0)
         if self.before_map_access is not None:
             t0 = time.perf_counter()
             self.before_map_access()

@@ -22,6 +22,7 @@ from slam.concurrency import BundleAdjustProcess, KeyframeWorker, MapLock
 from slam.depth import DepthConfig, DepthPredictor, DepthSource, build_depth_source
 from slam.frontend import FrameResult, Frontend, FrontendConfig, Keyframe
 from slam.relocalization import RelocalizationConfig
+from slam.stereo_sparse import SparseStereo
 from slam.types import Camera, Frame
 
 log = logging.getLogger(__name__)
@@ -63,7 +64,14 @@ class SlamSystem:
         self.cfg, self.camera = cfg, camera
         self.depth_source = depth_source or build_depth_source(cfg.depth, camera, predictor)
         kind = "none" if cfg.depth.source == "mono" else cfg.depth.source
-        self.frontend = Frontend(cfg.frontend, camera, depth_kind=kind)
+        self.sparse_stereo: SparseStereo | None = None
+        """``stereo_matching: sparse``: the keypoint matcher the frontend gets its depths from."""
+        keypoint_depth = None
+        if cfg.depth.source == "stereo" and cfg.depth.stereo_matching == "sparse":
+            self.sparse_stereo = SparseStereo(camera, cfg.frontend.features, cfg.depth.sparse,
+                                              cfg.depth.min_depth_m, cfg.depth.max_depth_m)
+            keypoint_depth = self.sparse_stereo.keypoint_depth
+        self.frontend = Frontend(cfg.frontend, camera, depth_kind=kind, keypoint_depth=keypoint_depth)
         self._listeners: list[tuple[KeyframeListener, Prepare | None]] = []
         self._init_ref_frame: Frame | None = None
         """Monocular: the reference frame of the initialisation, which becomes the first keyframe on success."""
@@ -107,7 +115,8 @@ class SlamSystem:
         return self.worker is not None
 
     def process(self, frame: Frame, depth: np.ndarray | None | bool = False) -> tuple[FrameResult, np.ndarray]:
-        """Depth + tracking for one frame. Returns the result and the validated depth_m (H, W) float32 (None: mono).
+        """Depth + tracking for one frame. Returns the result and the validated depth_m (H, W) float32
+        (None: mono, and sparse stereo, whose keypoint depths come from ``frame.rgb_right`` in the frontend).
 
         ``depth``: the frame's depth when the caller computed it already (a prefetch thread), else False.
         """
@@ -115,7 +124,7 @@ class SlamSystem:
         if depth is False:
             depth = self.depth_source.depth(frame)
         t_depth = (time.perf_counter() - t0) * 1000.0
-        result = self.frontend.track(frame.index, frame.timestamp_s, frame.rgb, depth)
+        result = self.frontend.track(frame.index, frame.timestamp_s, frame.rgb, depth, frame.rgb_right)
         result.timings_ms = {"depth": t_depth, **result.timings_ms}
         if self.frontend.mono and self.frontend.init_reference_index == frame.index:
             # This frame became the initialisation's reference: on success it is the first keyframe.
