@@ -71,10 +71,10 @@ class DepthConfig(BaseModel):
     """``source: stereo`` only. dense: an SGBM depth map per frame, looked up at the keypoints;
     sparse: no depth map, each left ORB keypoint is matched to the right image's ORB keypoints with
     SAD sub-pixel refinement (ORB-SLAM2's stereo frontend, ``slam.stereo_sparse``). On KITTI 06
-    frames 0-50: 71 ms a frame (median) against SGBM's 184 ms, 43 % of the keypoints get a depth
-    (SGBM 69 %), median 1.7 % from SGBM's; tracking ATE SE(3) 0.107 m against 0.087 m (fewer map
-    points). Keyframe listeners then get no dense depth (None, as in monocular mode: no ICP loop
-    refinement)."""
+    frames 0-50: 61-71 ms a frame (median, two timings) against SGBM's 183-184 ms; 43 % of the
+    keypoints get a depth (SGBM 69 %), median 1.7 % from SGBM's; tracking ATE SE(3) 0.107 m against
+    0.087 m (fewer map points). Keyframe listeners then get no dense depth (None, as in monocular
+    mode: no ICP loop refinement)."""
     sparse: SparseStereoConfig = SparseStereoConfig()
     """The sparse stereo matcher (``stereo_matching: sparse``)."""
     sgbm_num_disparities: int = Field(128, ge=16, multiple_of=16)
