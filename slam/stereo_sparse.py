@@ -7,9 +7,11 @@ its ``Frame::ComputeStereoMatches``:
 
 1. ORB on the right image with the left image's extractor settings (``OrbExtractor``).
 2. Candidates: right keypoints within +-``row_radius_px * scale_factor**octave`` rows of the left
-   keypoint (ORB-SLAM2 widens each right keypoint's row band by its scale), with a disparity
-   u_L - u_R in [fx b / max_depth, fx b / min_depth] and a pyramid level within
-   +-``octave_tolerance`` of the left one (``ComputeStereoMatches``: ``minD``/``maxD``, ``levelL``).
+   keypoint, the octave being the left keypoint's (ORB-SLAM2 scales the band by the right
+   keypoint's octave; with octaves within +-1 the two differ by one scale factor at most), with a
+   disparity u_L - u_R in [fx b / max_depth, fx b / min_depth] (ORB-SLAM2: [0, fx]) and a pyramid
+   level within +-``octave_tolerance`` of the left one (``ComputeStereoMatches``: ``vRowIndices``,
+   ``minD``/``maxD``, ``levelL``).
 3. The candidate with the least Hamming distance, kept if <= ``max_hamming``
    (``thOrbDist = (TH_HIGH + TH_LOW) / 2 = 75``); no ratio test, as in ORB-SLAM2.
 4. Sub-pixel refinement on the left keypoint's pyramid level (images resized like OpenCV's ORB
