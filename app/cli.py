@@ -604,11 +604,57 @@ def train_detector_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = t
 
 @train_app.command("depth")
 def train_depth_cmd(config: Optional[Path] = _CONFIG_OPT, set_: list[str] = typer.Option([], "--set", help="Override KEY=VALUE."),
-                    nproc: int = _NPROC_OPT) -> None:
+                    nproc: int = _NPROC_OPT,
+                    from_run: Optional[Path] = typer.Option(None, "--from-run", help="Fine-tune on a sequence semslam tracked: this results folder's poses and frames, no ground truth (the config defaults to configs/train_depth_from_run.yaml)."),
+                    ) -> None:
     """The depth network (FCN-8s or the MobileNetV2 variant), supervised or self-supervised."""
     from nets.train_depth import TrainDepthConfig, train_depth
 
+    if from_run is not None:
+        cfg = _from_run_config(from_run, config, set_)
+        _launch_training(train_depth, cfg, nproc, "last.pth")
+        typer.echo(f"fine-tuned depth network: {cfg.pack_to}\n  semslam run ... --depth net --depth-weights {cfg.pack_to}")
+        return
     _launch_training(train_depth, _train_config(TrainDepthConfig, config, set_), nproc, "last.pth")
+
+
+def _from_run_config(run_dir: Path, config: Optional[Path], sets: list[str]):
+    """The fine-tuning config of ``train depth --from-run``: the run's dataset and frames as a ``posed``
+    source whose poses are the run's own, starting from the network the run used (else the shipped one)."""
+    import json
+
+    import yaml
+
+    from nets.train_depth import TrainDepthConfig
+    from slam.errors import ConfigError
+    from slam.paths import default_depth_weights
+
+    run_dir = run_dir.expanduser()
+    if not (run_dir / "config.yaml").is_file() or not (run_dir / "poses_kitti.txt").is_file():
+        raise ConfigError(f"--from-run {run_dir}: not a semslam results folder (config.yaml, poses_kitti.txt)")
+    run = yaml.safe_load((run_dir / "config.yaml").read_text())
+    metrics = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").is_file() else {}
+    d = run["dataset"]
+    frames = [int(line.split(",", 1)[0]) for line in (run_dir / "timings.csv").read_text().splitlines()[1:]
+              if line.split(",")[1:2] and line.split(",")[1] in ("INIT", "OK", "RELOCALIZED")]
+    if len(frames) < 10:
+        raise ConfigError(f"--from-run {run_dir}: the run tracked {len(frames)} frames; fine-tuning needs at least 10")
+    init = metrics.get("depth_weights") or (str(default_depth_weights()) if default_depth_weights() else None)
+    source = {"kind": "posed", "loader": d["loader"], "path": d.get("path"), "sequence": d.get("sequence"),
+              "options": d.get("options") or {}, "start": frames[0], "stop": frames[-1] + 1,
+              "max_depth_m": 60.0, "poses_from": str(run_dir)}
+    base = config or Path(__file__).resolve().parents[1] / "configs" / "train_depth_from_run.yaml"
+    data = yaml.safe_load(base.read_text()) or {}
+    data.update({"train": [source], "val": [], "init_weights": init,
+                 "out_dir": str(run_dir / "depth_training"), "pack_to": str(run_dir / "depth_from_run.pth")})
+    tmp = run_dir / "depth_training" / "config.yaml"
+    tmp.parent.mkdir(parents=True, exist_ok=True)
+    tmp.write_text(yaml.safe_dump(data, sort_keys=False))
+    cfg = _train_config(TrainDepthConfig, tmp, sets)
+    if cfg.init_weights is None:
+        raise ConfigError("--from-run: no network to start from (the run used none and weights/depth_mobilenet_kitti.pth is absent); "
+                          "--set init_weights=PATH")
+    return cfg
 
 
 @app.command("eval-loops")

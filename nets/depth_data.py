@@ -61,6 +61,10 @@ class DepthSourceConfig(BaseModel):
     """Ground-truth depth above this is invalid."""
     sparse: SparseDepthConfig = SparseDepthConfig()
     """posed: how sparse depth is triangulated."""
+    poses_from: str | None = None
+    """posed: a semslam results folder whose tracked (loop-corrected) poses replace the dataset's
+    ground truth (``semslam train depth --from-run``: depth learnt from the user's own video). Its
+    frames must cover [start, stop); the depths then have the run's scale."""
     photometric_neighbours: tuple[int, ...] = (-1, 1)
     """posed: frame offsets of the source images for the photometric loss (used when its weight > 0)."""
 
@@ -105,6 +109,27 @@ class DepthSample:
     name: str = ""
 
 
+def run_poses(run_dir: str | Path, frames: range) -> np.ndarray:
+    """T_world_cam (len(frames), 4, 4) of ``frames`` as the semslam run in ``run_dir`` tracked them
+    (``poses_kitti.txt`` row k is ``timings.csv`` row k's frame index). Frames the run has no pose
+    for (before its initialisation, or lost) are an error naming them."""
+    from slam.metrics import read_kitti
+
+    run_dir = Path(run_dir)
+    poses_file, timings = run_dir / "poses_kitti.txt", run_dir / "timings.csv"
+    for f in (poses_file, timings):
+        if not f.is_file():
+            raise DatasetError(f"{f}: not found; expected a semslam results folder")
+    P = read_kitti(poses_file)
+    rows = [line.split(",", 2) for line in timings.read_text().splitlines()[1:] if line.strip()]
+    by_index = {int(r[0]): (k, r[1]) for k, r in enumerate(rows) if k < len(P)}
+    missing = [i for i in frames if i not in by_index or by_index[i][1] not in ("INIT", "OK", "RELOCALIZED")]
+    if missing:
+        raise DatasetError(f"{run_dir}: the run has no tracked pose for {len(missing)} of frames "
+                           f"{frames.start}-{frames.stop - 1} (first: {missing[0]}); pick start/stop inside what it tracked")
+    return P[[by_index[i][0] for i in frames]]
+
+
 def load_source(cfg: DepthSourceConfig, with_neighbours: bool = False, cache_dir: str | Path | None = None) -> list[DepthSample]:
     """All samples of one source (in memory). ``cache_dir``: keep triangulated sparse depth there
     (one ``.npz`` per source configuration), so repeated runs skip the triangulation."""
@@ -134,10 +159,14 @@ def load_source(cfg: DepthSourceConfig, with_neighbours: bool = False, cache_dir
             f = ds[i]
             samples.append(DepthSample(f.rgb, K, depth_m=stereo.depth(f), name=f"{tag}/{i}"))
     else:
-        if ds.gt_poses is None:
-            raise DatasetError(f"{ds.description}: kind 'posed' needs poses (this dataset has no ground truth)")
+        if cfg.poses_from is not None:
+            poses = run_poses(cfg.poses_from, frames)
+        elif ds.gt_poses is None:
+            raise DatasetError(f"{ds.description}: kind 'posed' needs poses (this dataset has no ground truth; "
+                               f"poses_from can take them from a semslam run)")
+        else:
+            poses = ds.gt_poses[cfg.start:stop]
         rgbs = [ds[i].rgb for i in frames]
-        poses = ds.gt_poses[cfg.start:stop]
         cache = None
         if cache_dir is not None:
             key = hashlib.sha1((cfg.model_dump_json() + ds.description).encode()).hexdigest()[:12]
