@@ -296,6 +296,8 @@ class RerunViewer:
         self._n_poses = 0
         self._det_logged = False
         self._last_image = None  # the camera image archetype last logged (reused for the keyframe view)
+        self._det_pending: dict[int, tuple[int, float, object]] = {}
+        """Keyframes whose detections had not arrived on their frame (concurrent mode): frame index, time, image."""
         self._viewer_ms = 0.0
         self._warned: set[str] = set()
         self._last_state = None
@@ -403,6 +405,7 @@ class RerunViewer:
                 self._log_map(state)
                 self._log_objects(state)
                 self._log_loops(kfs, state, force=True)
+                self._log_late_detections(state)
             rec.flush(timeout_sec=60.0)
         finally:
             if self.mode in ("rrd", "spawn", "connect"):
@@ -546,12 +549,38 @@ class RerunViewer:
                                                         radii=rr.Radius.ui_points(1.0), draw_order=30.0))
 
     def _log_detections(self, frame, result, state) -> None:
+        """The keyframe's detections on its frame. In concurrent mode the detector runs after the
+        keyframe's frame was shown: its boxes are logged when they arrive, at the keyframe's own frame
+        time (and cleared on the next frame), so the recording reads as a sync run's."""
+        self._log_late_detections(state, result)
         det = self._guard("detections", self._detections, state, result.keyframe_id) if result.keyframe_id is not None else None
+        if result.keyframe_id is not None:
+            if det is None:
+                self._det_pending[result.keyframe_id] = (result.index, result.timestamp_s, self._last_image)
         if det is None:
             if self._det_logged:
                 self.rec.log("world/camera/detections", rr.Clear(recursive=False))
                 self._det_logged = False
             return
+        self._log_boxes(det)
+
+    def _log_late_detections(self, state, result=None) -> None:
+        for kf_id in list(self._det_pending):
+            det = self._guard("detections", self._detections, state, kf_id)
+            if det is None:
+                continue
+            index, ts, image = self._det_pending.pop(kf_id)
+            self._set_time(index, ts)
+            last, self._last_image = self._last_image, image
+            self._log_boxes(det)
+            self._last_image = last
+            self._set_time(index + 1, ts)
+            self.rec.log("world/camera/detections", rr.Clear(recursive=False))
+            self._det_logged = False
+            if result is not None:
+                self._set_time(result.index, result.timestamp_s)
+
+    def _log_boxes(self, det) -> None:
         boxes, names, scores = det
         if scores is not None:
             keep = scores >= self.cfg.min_detection_score

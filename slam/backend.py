@@ -176,7 +176,10 @@ class Backend:
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Every frame given to ``add_frame`` with the corrections so far: (indices (N,) int64, T_world_cam (N, 4, 4) float64)."""
         idx = np.array([f[0] for f in self._frames], np.int64)
-        poses = np.array([rigid(self._held[k] @ rel) for _, k, rel in self._frames]).reshape(-1, 4, 4)
+        kfs = self.frontend.keyframes
+        # A keyframe the back end has not seen yet (concurrent mode: its listener is still queued)
+        # is where the frontend holds it.
+        poses = np.array([rigid(self._held.get(k, kfs[k].T_world_cam) @ rel) for _, k, rel in self._frames]).reshape(-1, 4, 4)
         return idx, poses
 
     def keyframe_poses(self, tracked: bool = False) -> tuple[np.ndarray, np.ndarray]:

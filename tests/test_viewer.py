@@ -57,8 +57,10 @@ def values(row: dict, component: str) -> np.ndarray:
 def recorded_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("viewer")
     # The oracle detector (the scene's own boxes) feeds the real semantic map cheaply; no loop encoder.
+    # --sync: what is logged on which frame is the viewer's policy, not the worker threads' timing.
     cfg = load_config(None, {"dataset": {"loader": "synthetic", "options": {"n_frames": 30, "width": 320, "height": 240}},
-                             "output": {"out_dir": str(tmp)}, "detector": {"name": "oracle"}, "loops": {"encoder": "none"}})
+                             "output": {"out_dir": str(tmp)}, "detector": {"name": "oracle"}, "loops": {"encoder": "none"},
+                             "slam": {"concurrent": False}})
     viewer = RerunViewer("rrd", rrd_path=tmp / "run.rrd")
     pipeline = Pipeline(cfg, viewer=viewer)
     summary = pipeline.run(progress=False)
@@ -107,6 +109,23 @@ def test_counts_match_the_run(recorded_run):
     assert len(traj["LineStrips3D:strips"].values[0].values) == s.n_frames
     ate = with_component(rows["/plots/error/ate_m"], "Scalars:scalars")
     assert 0.0 <= ate[-1]["Scalars:scalars"].values[0].as_py() < 0.1
+
+
+def test_concurrent_run_logs_every_keyframes_detections_on_its_frame(tmp_path):
+    """Concurrent mode: the detector runs after the keyframe's frame was shown; its boxes still land
+    on the keyframe's frame in the recording, and the map on the last frame holds every live point."""
+    cfg = load_config(None, {"dataset": {"loader": "synthetic", "options": {"n_frames": 30, "width": 320, "height": 240}},
+                             "output": {"out_dir": str(tmp_path)}, "detector": {"name": "oracle"}, "loops": {"encoder": "none"}})
+    viewer = RerunViewer("rrd", rrd_path=tmp_path / "run.rrd")
+    p = Pipeline(cfg, viewer=viewer)
+    s = p.run(progress=False)
+    assert s.metrics["concurrency"]["mode"] == "concurrent"
+    rows = read_rrd(tmp_path / "run.rrd")
+    kf_frame = {kf.id: kf.frame_index for kf in p.system.keyframes}
+    det_rows = {r["frame"] for r in with_component(rows["/world/camera/detections"], "Boxes2D:half_sizes")}
+    assert det_rows == {kf_frame[k] for k, d in p.semantic.detections_by_kf.items()} and len(det_rows) == s.n_keyframes
+    maps = with_component(rows["/world/map/points"], "Points3D:positions")
+    assert n_values(maps[-1], "Points3D:positions") == p.system.frontend.map.n_alive
 
 
 def test_semantic_map_in_the_recording(recorded_run):
