@@ -3,6 +3,8 @@
 import hashlib
 import os
 import socket
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +33,30 @@ def _connect_ex(self, address):
 
 
 socket.socket.connect, socket.socket.connect_ex = _connect, _connect_ex
+
+
+@dataclass
+class Result:
+    """What a ``semslam`` command did: exit code, stdout, stderr."""
+
+    code: int
+    out: str
+    err: str
+
+
+def run_cli(capsys, *args) -> Result:
+    """``semslam ARGS`` in this process through ``app.cli.main`` (the console script's entry point)."""
+    from app import cli
+
+    argv = sys.argv
+    sys.argv = ["semslam", *map(str, args)]
+    try:
+        with pytest.raises(SystemExit) as e:
+            cli.main()
+    finally:
+        sys.argv = argv
+    cap = capsys.readouterr()
+    return Result(int(e.value.code or 0), cap.out, cap.err)
 
 
 def find_shared_data() -> Path:

@@ -20,7 +20,6 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -31,6 +30,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from app.config import load_config
+from conftest import Result, run_cli
 from slam.datasets import build_dataset
 from slam.datasets.base import is_rotation, load_camera_yaml, read_image_rgb, read_times, read_tum_trajectory
 from slam.datasets.kitti import read_kitti_calib, read_kitti_poses
@@ -44,28 +44,6 @@ FAST = {"detector": {"name": "none"}, "loops": {"encoder": "none"}}
 
 
 # ----------------------------------------------------------------- running the CLI and judging what it left
-@dataclass
-class Result:
-    code: int
-    out: str
-    err: str
-
-
-def run_cli(capsys, *args) -> Result:
-    """``semslam ARGS`` in this process through ``app.cli.main`` (the console script's entry point)."""
-    from app import cli
-
-    argv = sys.argv
-    sys.argv = ["semslam", *map(str, args)]
-    try:
-        with pytest.raises(SystemExit) as e:
-            cli.main()
-    finally:
-        sys.argv = argv
-    cap = capsys.readouterr()
-    return Result(int(e.value.code or 0), cap.out, cap.err)
-
-
 def run_subprocess(*args, **kw) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "app.cli", *map(str, args)], cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, **kw)

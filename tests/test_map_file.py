@@ -2,7 +2,6 @@
 
 import csv
 import json
-import sys
 import zipfile
 from pathlib import Path
 
@@ -11,6 +10,7 @@ import pytest
 
 from app.config import load_config
 from app.pipeline import Pipeline
+from conftest import run_cli
 from maps.map_file import MAP_FILE, SCHEMA_VERSION, map_contents, read_map, restore_map, save_map
 from slam.errors import MapError
 from slam.metrics import evaluate
@@ -169,20 +169,6 @@ def test_localize_needs_a_map(tmp_path):
 
 
 # ----------------------------------------------------------------- bad map files, one line each
-def _run_cli(capsys, *args):
-    from app import cli
-
-    argv = sys.argv
-    sys.argv = ["semslam", *map(str, args)]
-    try:
-        with pytest.raises(SystemExit) as e:
-            cli.main()
-    finally:
-        sys.argv = argv
-    cap = capsys.readouterr()
-    return int(e.value.code or 0), cap.out, cap.err
-
-
 def _newer(src: Path, dst: Path) -> Path:
     with np.load(src) as z:
         arrays = {k: z[k] for k in z.files}
@@ -217,7 +203,8 @@ def test_bad_map_files_fail_with_one_line(mapped, tmp_path, capsys, kind, needle
         bad = tmp_path / "nothing.npz"
     for args in (["maps", "info", bad], ["run", "synthetic", "--opt", "width=320", "--opt", "height=240", "-n", "2",
                                         "--map", bad, "-o", tmp_path / "out", "--no-progress"]):
-        code, out, err = _run_cli(capsys, *args)
+        r = run_cli(capsys, *args)
+        code, out, err = r.code, r.out, r.err
         lines = [x for x in err.splitlines() if x.startswith("semslam:")]
         assert code == 2 and len(lines) == 1 and "Traceback" not in err, err
         assert lines[0].startswith("semslam: error:") and needle in lines[0] and str(bad) in lines[0], lines[0]
@@ -238,13 +225,15 @@ def test_a_damaged_member_is_one_line(mapped, tmp_path):
 
 
 def test_maps_info_prints_the_figures(mapped, capsys):
-    code, out, err = _run_cli(capsys, "maps", "info", mapped)
+    r = run_cli(capsys, "maps", "info", mapped)
+    code, out, err = r.code, r.out, r.err
     assert code == 0, err
     m = read_map(mapped).manifest
     assert f"schema {SCHEMA_VERSION}" in out
     assert f"keyframes  {m['counts']['keyframes']} " in out
     assert f"{m['counts']['map_points_alive']} alive" in out
     assert "OrbBowPlaceEncoder, sparse" in out
-    code, out, _ = _run_cli(capsys, "maps", "info", mapped, "--json")
+    r = run_cli(capsys, "maps", "info", mapped, "--json")
+    code, out = r.code, r.out
     info = json.loads(out)
     assert info["counts"] == m["counts"] and info["bytes_per_keyframe"] > 0

@@ -1,0 +1,65 @@
+"""``semslam train depth --from-run``: the depth network fine-tuned on a run's own poses (no ground truth)."""
+
+import numpy as np
+import pytest
+
+from app.config import load_config
+from app.pipeline import Pipeline
+from conftest import run_cli
+from nets.depth_data import run_poses
+from slam.errors import DatasetError
+from slam.metrics import read_kitti
+from slam.paths import default_depth_weights
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("from_run")
+    cfg = load_config(None, {"dataset": {"loader": "synthetic", "options": {"n_frames": 24, "width": 320, "height": 240}},
+                             "slam": {"depth": {"source": "sensor"}, "concurrent": False}, "detector": {"name": "none"},
+                             "loops": {"encoder": "none"}, "output": {"out_dir": str(tmp), "plots": False}})
+    s = Pipeline(cfg).run(progress=False)
+    assert s.status == "finished" and s.n_tracked == 24
+    return s.run_dir
+
+
+def test_run_poses_are_the_runs_own(run_dir):
+    P = run_poses(run_dir, range(4, 20))
+    assert np.array_equal(P, read_kitti(run_dir / "poses_kitti.txt")[4:20])
+    with pytest.raises(DatasetError, match="no tracked pose for 6 of frames 0-29"):
+        run_poses(run_dir, range(0, 30))
+
+
+def test_from_run_config_takes_the_runs_data_and_poses(run_dir):
+    from app.cli import _from_run_config
+
+    cfg = _from_run_config(run_dir, None, ["iterations=3"])
+    (src,) = cfg.train
+    assert (src.kind, src.loader, src.start, src.stop, src.poses_from) == ("posed", "synthetic", 0, 24, str(run_dir))
+    assert src.options == {"n_frames": 24, "width": 320, "height": 240}
+    assert cfg.iterations == 3 and cfg.val == []
+    assert cfg.pack_to == str(run_dir / "depth_from_run.pth")
+    shipped = default_depth_weights()
+    if shipped is None:
+        pytest.skip("weights/depth_mobilenet_kitti.pth is not in this checkout")
+    assert cfg.init_weights == str(shipped)
+
+
+def test_train_depth_from_run_writes_weights_that_run(run_dir, capsys):
+    if default_depth_weights() is None:
+        pytest.skip("weights/depth_mobilenet_kitti.pth is not in this checkout")
+    from nets.depth import load_depth_predictor
+
+    r = run_cli(capsys, "train", "depth", "--from-run", run_dir, "--set", "iterations=2", "--set", "batch_size=2",
+                "--set", "progress=false")
+    assert r.code == 0, r.err
+    out = run_dir / "depth_from_run.pth"
+    assert out.is_file() and f"--depth-weights {out}" in r.out
+    depth = load_depth_predictor(str(out)).predict(np.full((240, 320, 3), 128, np.uint8))
+    assert depth.shape == (240, 320) and np.isfinite(depth).all() and (depth > 0).all()
+
+
+def test_from_run_on_a_folder_that_is_no_run(tmp_path, capsys):
+    r = run_cli(capsys, "train", "depth", "--from-run", tmp_path)
+    lines = [x for x in r.err.splitlines() if x.startswith("semslam:")]
+    assert r.code == 2 and len(lines) == 1 and "not a semslam results folder" in lines[0] and str(tmp_path) in lines[0], r.err
