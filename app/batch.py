@@ -65,6 +65,11 @@ RUN_RECORD = "batch_run.json"
 """The per-run record of a batch, in ``<out_dir>/runs/<id>/``."""
 
 
+
+RUN_DEFAULTS: dict = {"slam": {"concurrent": False}}
+"""Under every run's overrides: a batch runs each run sequentially (``--sync``). Ray already spreads
+the runs over the CPUs, one reserved CPU each, and a sync run gives the same figures when repeated."""
+
 class Resources(BaseModel):
     """Ray resources of one run (``ray.remote(num_cpus=..., num_gpus=...)``)."""
 
@@ -232,7 +237,7 @@ def expand(spec: BatchSpec, source: str | Path = "spec") -> list[RunTask]:
         for variant, vover in (e.variants.items() if e.variants else [(None, {})]):
             for r in range(repeats):
                 run_id = e.name + (f"-{variant}" if variant else "") + (f"-r{r}" if repeats > 1 else "")
-                over = _merge(_merge(_merge(spec.overrides, base), e.overrides), vover)
+                over = _merge(_merge(_merge(_merge(RUN_DEFAULTS, spec.overrides), base), e.overrides), vover)
                 over = _merge(over, {"output": {"out_dir": str(out_root / "runs" / run_id)}})
                 where = f"runs.{k} ({run_id})"
                 if e.config is not None and not Path(e.config).is_file():
