@@ -20,7 +20,8 @@ SCENE = {"n_frames": 300, "width": 320, "height": 240}
 def _run(out, blackout: bool):
     opts = dict(SCENE, **({"blackout_start": 145, "blackout_frames": 10} if blackout else {}))
     cfg = load_config(None, {"dataset": {"loader": "synthetic", "options": opts, "start": 110, "n_frames": 90},
-                             "slam": {"depth": {"source": "sensor"}}, "detector": {"name": "none"},
+                             "slam": {"depth": {"source": "sensor"}, "concurrent": False},  # --sync: which keyframe merges is timing-free
+                             "detector": {"name": "none"},
                              "loops": {"encoder": "orb_bow"}, "output": {"out_dir": str(out), "plots": False}})
     p = Pipeline(cfg)
     return p, p.run(progress=False)

@@ -19,8 +19,9 @@ SCENE = {"n_frames": 80, "width": 320, "height": 240}
 
 
 def _cfg(out: Path, start: int = 0, n: int | None = None, **over):
+    # --sync: these tests check which frame relocalises or merges, which the worker threads' timing can shift.
     data = {"dataset": {"loader": "synthetic", "options": SCENE, "start": start, "n_frames": n},
-            "slam": {"depth": {"source": "sensor"}}, "detector": {"name": "oracle"},
+            "slam": {"depth": {"source": "sensor"}, "concurrent": False}, "detector": {"name": "oracle"},
             "loops": {"encoder": "orb_bow"}, "output": {"out_dir": str(out), "plots": False}}
     for k, v in over.items():
         data[k] = v
