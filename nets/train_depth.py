@@ -265,7 +265,8 @@ def train_depth(cfg: TrainDepthConfig) -> Path:
         best = float((ckpt.get("metrics") or {}).get("best_rel", math.inf))
         log.info("resuming %s at iteration %d", cfg.resume, start_it)
     else:
-        model = build_depth_net(cfg.net, pretrained=True)
+        # Fine-tuning replaces every weight, so the ImageNet encoder is only fetched for a fresh start.
+        model = build_depth_net(cfg.net, pretrained=cfg.init_weights is None)
         if cfg.init_weights:
             model.load_state_dict(model_from_checkpoint(read_checkpoint(cfg.init_weights), cfg.init_weights)[0].state_dict())
         model = model.to(dist.device)

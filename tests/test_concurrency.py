@@ -24,13 +24,25 @@ def _cfg(tmp_path, concurrent: bool, n_frames: int = 60, **over):
 
 
 def test_sync_runs_are_identical(tmp_path):
-    """--sync: two runs of the same frames give bit-identical poses and the same map."""
-    runs = [Pipeline(_cfg(tmp_path / str(k), False)).run(progress=False) for k in range(2)]
-    (t0, P0), (t1, P1) = (read_tum(r.run_dir / "poses_tum.txt") for r in runs)
-    assert np.array_equal(P0, P1) and np.array_equal(t0, t1)
-    assert runs[0].n_keyframes == runs[1].n_keyframes and runs[0].n_map_points == runs[1].n_map_points
-    m = json.loads((runs[0].run_dir / "metrics.json").read_text())
-    assert m["concurrency"] == {"mode": "sync"}
+    """--sync: two runs of the same frames (two ``semslam run --sync`` processes) give bit-identical
+    poses and the same map."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    dirs = []
+    for k in range(2):
+        out = tmp_path / str(k)
+        r = subprocess.run([sys.executable, "-m", "app.cli", "run", "synthetic", "--opt", "n_frames=60", "--opt", "width=320",
+                            "--opt", "height=240", "--sync", "--no-progress", "-o", str(out)], cwd=repo, capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        dirs.append(next(out.rglob("metrics.json")).parent)
+    (t0, P0), (t1, P1) = (read_tum(d / "poses_tum.txt") for d in dirs)
+    assert np.array_equal(P0, P1) and np.array_equal(t0, t1) and len(t0) == 60
+    m0, m1 = (json.loads((d / "metrics.json").read_text()) for d in dirs)
+    assert (m0["keyframes"], m0["map_points"]) == (m1["keyframes"], m1["map_points"])
+    assert m0["concurrency"] == {"mode": "sync"}
 
 
 def test_concurrent_run_maps_and_dispatches_every_keyframe(tmp_path):
