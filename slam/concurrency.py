@@ -47,31 +47,14 @@ class MapLock:
         self._lock = threading.Lock() if enabled else None
         self.wait_ms = 0.0
         """Time threads spent waiting for the lock (ms, all threads)."""
-        self._waiting = 0
-        self._taken = 0
 
     def __enter__(self) -> "MapLock":
         if self._lock is not None:
             if not self._lock.acquire(blocking=False):
                 t0 = time.perf_counter()
-                self._waiting += 1
                 self._lock.acquire()
-                self._waiting -= 1
                 self.wait_ms += (time.perf_counter() - t0) * 1000.0
-            self._taken += 1
         return self
-
-    def pause(self, timeout_s: float = 0.2) -> None:
-        """Inside a ``with lock:`` block: if another thread waits for the lock, let it have it once
-        (a plain release and re-acquire would usually win the lock straight back)."""
-        if self._lock is None or not self._waiting:
-            return
-        taken = self._taken
-        self._lock.release()
-        t_end = time.perf_counter() + timeout_s
-        while self._taken == taken and time.perf_counter() < t_end:
-            time.sleep(0.0005)
-        self.__enter__()
 
     def __exit__(self, *exc) -> None:
         if self._lock is not None:

@@ -120,7 +120,7 @@ def test_keyframe_worker_back_pressure_order_and_errors():
     w.close()
 
 
-def test_map_lock_pause_hands_over_to_a_waiter():
+def test_map_lock_released_lets_another_thread_in():
     lock, order = MapLock(), []
 
     def other():
@@ -131,9 +131,10 @@ def test_map_lock_pause_hands_over_to_a_waiter():
         t = threading.Thread(target=other)
         t.start()
         time.sleep(0.05)
-        lock.pause()  # the waiting thread goes first
+        assert order == []  # held: the other thread waits
+        with lock.released():  # as during the BA solve in its process
+            t.join(timeout=5)
         order.append("owner")
-    t.join()
     assert order == ["other", "owner"] and lock.wait_ms > 0
 
 
