@@ -107,7 +107,11 @@ def check_output_file(path: Path, what: str) -> None:
 
 def read_status(run_dir: str | Path) -> dict | None:
     """The run's ``metrics.json`` as a dict, with ``status`` ``killed`` when it says running but its
-    process is gone; None when there is none (or it does not parse)."""
+    process is gone; None when there is none (or it does not parse).
+
+    A run killed with SIGKILL in the middle of an atomic write leaves that write's hidden temporary
+    file (``.metrics.json.*.tmp``; the file it was replacing is whole). Its writer is dead, so a
+    killed run's temporary files are removed here."""
     p = Path(run_dir) / "metrics.json"
     try:
         m = json.loads(p.read_text())
@@ -117,6 +121,8 @@ def read_status(run_dir: str | Path) -> dict | None:
         return None
     if m.get("status") == "running" and isinstance(m.get("pid"), int) and not _pid_alive(m["pid"]):
         m["status"] = "killed"
+        for tmp in Path(run_dir).glob(".*.tmp"):
+            tmp.unlink(missing_ok=True)
     return m
 
 

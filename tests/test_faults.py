@@ -666,6 +666,21 @@ def test_disk_full_or_read_only_mid_run(tmp_path, capsys, monkeypatch, err):
     assert read_status(run)["status"] == "running"  # this process still lives; a dead one reads "killed"
 
 
+def test_killed_run_loses_its_temporary_files(tmp_path):
+    """kill -9 in the middle of an atomic write leaves its hidden temporary file; reading the status of
+    the run (dead pid) removes it, and keeps it while the writer lives."""
+    from app.results import read_status
+
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    for pid, kept in ((os.getpid(), True), (dead.pid, False)):
+        (tmp_path / "metrics.json").write_text(json.dumps({"status": "running", "pid": pid, "frames": 3}))
+        (tmp_path / ".metrics.json.x1y2.tmp").write_text('{"status": "runn')
+        assert read_status(tmp_path)["status"] == ("running" if kept else "killed")
+        assert (tmp_path / ".metrics.json.x1y2.tmp").exists() == kept
+        assert json.loads((tmp_path / "metrics.json").read_text())["frames"] == 3
+
+
 def test_atomic_write_failure_keeps_the_old_file(tmp_path, monkeypatch):
     """A write that fails half-way (disk full) leaves the previous file whole and no temporary file."""
     import slam.files
@@ -752,8 +767,8 @@ def test_signal_mid_run(tmp_path, capsys, sig):
     time.sleep(1.0)  # past one status period
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=120)
+    m = read_status(run)  # for a killed run, this also removes the temporary file of a write it was in
     assert_files_parse(tmp_path / "out")
-    m = read_status(run)
     n_poses = len(read_tum(run / "poses_tum.txt")[0])
     if sig == signal.SIGKILL:
         assert proc.returncode == -signal.SIGKILL
