@@ -107,7 +107,7 @@ def build_predictor(cfg: RunConfig):
         from nets.depth import load_depth_predictor  # the depth-network issue delivers this
     except ImportError:
         raise DepthError("--depth net: the depth network module (nets/depth.py) is not part of this version yet; use --depth sensor or stereo") from None
-    return load_depth_predictor(cfg.slam.depth.weights)
+    return load_depth_predictor(cfg.slam.depth.weights, backend=cfg.slam.depth.net_backend)
 
 
 def build_semantic_map(cfg: RunConfig, camera, system: SlamSystem):

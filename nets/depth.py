@@ -230,7 +230,31 @@ def _resize_back(m: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return cv2.resize(m.astype(np.float32), (hw[1], hw[0]), interpolation=cv2.INTER_LINEAR)
 
 
-class DepthNetPredictor:
+class _CostLog:
+    """Wall and thread-CPU time of every ``predict`` call, shared by both predictors."""
+
+    def _init_costs(self) -> None:
+        self.last_ms = self.last_cpu_ms = 0.0
+        self._costs: list[tuple[float, float]] = []
+
+    def _record(self, t0: float, c0: float) -> None:
+        self.last_ms = (time.perf_counter() - t0) * 1000.0
+        self.last_cpu_ms = (time.thread_time() - c0) * 1000.0
+        self._costs.append((self.last_ms, self.last_cpu_ms))
+
+    def cost_summary(self) -> dict:
+        """``calls``, median ``ms`` (wall) and ``cpu_ms`` (thread CPU) per call, ``input_hw``,
+        ``num_threads`` and ``backend`` (torch or onnxruntime)."""
+        c = np.array(self._costs).reshape(-1, 2)
+        med = np.median(c, axis=0) if len(c) else (float("nan"),) * 2
+        return {"calls": len(c), "ms_median": round(float(med[0]), 2), "cpu_ms_median": round(float(med[1]), 2),
+                "input_hw": list(self.input_hw), "num_threads": self.num_threads, "backend": self.backend}
+
+    def predict(self, rgb: np.ndarray) -> np.ndarray:
+        return self.predict_with_confidence(rgb)[0]
+
+
+class DepthNetPredictor(_CostLog):
     """A torch depth network as a ``slam.depth.DepthPredictor`` (batch 1, CPU).
 
     ``predict(rgb)``: rgb (H, W, 3) uint8 -> depth_m (H, W) float32 metres at the input resolution.
@@ -240,21 +264,15 @@ class DepthNetPredictor:
     time it does not grow with other processes' load); ``cost_summary()`` their medians over all calls.
     """
 
+    backend = "torch"
+
     def __init__(self, model: nn.Module, input_hw: tuple[int, int] = (228, 304), num_threads: int = 2,
                  net_cfg: DepthNetConfig | None = None):
         self.model = model.eval()
         self.input_hw = (int(input_hw[0]), int(input_hw[1]))
         self.num_threads = num_threads
         self.net_cfg = net_cfg
-        self.last_ms = self.last_cpu_ms = 0.0
-        self._costs: list[tuple[float, float]] = []
-
-    def cost_summary(self) -> dict:
-        """``calls``, median ``ms`` (wall) and ``cpu_ms`` (thread CPU) per call, ``input_hw``, ``num_threads``."""
-        c = np.array(self._costs).reshape(-1, 2)
-        med = np.median(c, axis=0) if len(c) else (float("nan"),) * 2
-        return {"calls": len(c), "ms_median": round(float(med[0]), 2), "cpu_ms_median": round(float(med[1]), 2),
-                "input_hw": list(self.input_hw), "num_threads": self.num_threads}
+        self._init_costs()
 
     def predict_with_confidence(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         t0, c0 = time.perf_counter(), time.thread_time()
@@ -266,22 +284,21 @@ class DepthNetPredictor:
         hw = rgb.shape[:2]
         depth = _resize_back(out["depth_m"][0, 0].numpy(), hw)
         conf = _resize_back(out["confidence"][0, 0].numpy(), hw) if "confidence" in out else None
-        self.last_ms = (time.perf_counter() - t0) * 1000.0
-        self.last_cpu_ms = (time.thread_time() - c0) * 1000.0
-        self._costs.append((self.last_ms, self.last_cpu_ms))
+        self._record(t0, c0)
         return depth, conf
 
-    def predict(self, rgb: np.ndarray) -> np.ndarray:
-        return self.predict_with_confidence(rgb)[0]
 
-
-class OnnxDepthPredictor:
+class OnnxDepthPredictor(_CostLog):
     """An exported depth network run by onnxruntime (CPU), same interface as ``DepthNetPredictor``.
 
-    The input size is the one baked into the ``.onnx`` graph (read from its input shape).
+    The input size is the one baked into the ``.onnx`` graph (read from its input shape). On this
+    2-core CPU it is about twice as fast as torch for the shipped network (``semslam bench depth
+    --onnx weights/depth_mobilenet_kitti.pth``: 128x416, one thread, 17.8 against 36.6 ms).
     """
 
-    def __init__(self, path: str | Path, num_threads: int = 2):
+    backend = "onnxruntime"
+
+    def __init__(self, path: str | Path, num_threads: int = 2, net_cfg: DepthNetConfig | None = None):
         try:
             import onnxruntime as ort
         except ImportError:
@@ -289,24 +306,26 @@ class OnnxDepthPredictor:
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = num_threads
         opts.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+        try:
+            self.session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own Fail / InvalidGraph types
+            raise DepthError(f"{path}: not a readable ONNX depth network ({str(e).splitlines()[0][:160]})") from None
         inp = self.session.get_inputs()[0]
         self.input_name = inp.name
         self.input_hw = (int(inp.shape[2]), int(inp.shape[3]))
         self.output_names = [o.name for o in self.session.get_outputs()]
-        self.last_ms = 0.0
+        self.num_threads = num_threads
+        self.net_cfg = net_cfg
+        self._init_costs()
 
     def predict_with_confidence(self, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         outs = dict(zip(self.output_names, self.session.run(None, {self.input_name: preprocess(rgb, self.input_hw)})))
         hw = rgb.shape[:2]
         depth = _resize_back(outs["depth_m"][0, 0], hw)
         conf = _resize_back(outs["confidence"][0, 0], hw) if "confidence" in outs else None
-        self.last_ms = (time.perf_counter() - t0) * 1000.0
+        self._record(t0, c0)
         return depth, conf
-
-    def predict(self, rgb: np.ndarray) -> np.ndarray:
-        return self.predict_with_confidence(rgb)[0]
 
 
 class _OnnxWrapper(nn.Module):
@@ -346,11 +365,56 @@ def export_onnx(weights: str | Path, out_path: str | Path, input_hw: tuple[int, 
     return out_path
 
 
-def load_depth_predictor(path: str, num_threads: int | None = None, input_hw: tuple[int, int] | None = None):
+NetBackend = Literal["auto", "torch", "onnxruntime"]
+ONNX_PARITY_REL = 1e-3
+"""An export is used only when its depth matches torch's to this relative error on a test image."""
+
+
+def onnx_cache_dir() -> Path:
+    """Where checkpoints exported for onnxruntime are kept: ``$SEMSLAM_ONNX_CACHE``, by default
+    ``$XDG_CACHE_HOME/semslam/onnx`` (``~/.cache/semslam/onnx``)."""
+    import os
+
+    if os.environ.get("SEMSLAM_ONNX_CACHE"):
+        return Path(os.environ["SEMSLAM_ONNX_CACHE"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "semslam" / "onnx"
+
+
+def _onnx_export_for(path: Path, model: nn.Module, input_hw: tuple[int, int]) -> Path:
+    """The ONNX export of checkpoint ``path`` at ``input_hw``, from the cache or made now (about 5 s).
+
+    The cache name holds the checkpoint's sha256, so a retrained file gets a new export. A new export
+    must reproduce torch's depth on a fixed random image (``ONNX_PARITY_REL``) before it is kept."""
+    import hashlib
+    import tempfile
+
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+    out = onnx_cache_dir() / f"{path.stem}-{digest}-{input_hw[0]}x{input_hw[1]}.onnx"
+    if out.is_file():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+        cand = export_onnx(path, Path(tmp) / out.name, input_hw)
+        rgb = np.random.default_rng(0).integers(0, 255, (*input_hw, 3), dtype=np.uint8)
+        ref = DepthNetPredictor(model, input_hw, 1).predict(rgb)
+        got = OnnxDepthPredictor(cand, 1).predict(rgb)
+        err = float(np.max(np.abs(got / np.maximum(ref, 1e-6) - 1.0)))
+        if not err <= ONNX_PARITY_REL:
+            raise DepthError(f"{path}: the ONNX export differs from torch by {err:.2g} (relative depth)")
+        cand.replace(out)
+    log.info("depth network exported for onnxruntime: %s", out)
+    return out
+
+
+def load_depth_predictor(path: str, num_threads: int | None = None, input_hw: tuple[int, int] | None = None,
+                         backend: NetBackend = "auto"):
     """The ``DepthPredictor`` stored at ``path``: a semslam depth checkpoint (``.pth``) or an ONNX export.
 
     The checkpoint carries its architecture and predictor config, so this one call rebuilds the
     right network; ``num_threads`` / ``input_hw`` override the stored inference settings.
+    ``backend``: torch runs the checkpoint as it is; onnxruntime runs its export (cached, see
+    ``_onnx_export_for``); auto takes onnxruntime when onnx and onnxruntime are installed and the
+    export works, else torch (with a warning saying why).
     Raises DepthError (saying how to train one) when the file is missing or not a depth checkpoint.
     """
     p = Path(path)
@@ -358,8 +422,19 @@ def load_depth_predictor(path: str, num_threads: int | None = None, input_hw: tu
         return OnnxDepthPredictor(p, num_threads or 2)
     ckpt = read_checkpoint(p)
     model, net_cfg, pred_cfg = model_from_checkpoint(ckpt, str(p))
-    log.info("depth network %s from %s (input %dx%d)", net_cfg.arch, p, *pred_cfg.input_hw)
-    return DepthNetPredictor(model, input_hw or pred_cfg.input_hw, num_threads or pred_cfg.num_threads, net_cfg)
+    hw = tuple(input_hw or pred_cfg.input_hw)
+    threads = num_threads or pred_cfg.num_threads
+    if backend != "torch":
+        try:
+            pred = OnnxDepthPredictor(_onnx_export_for(p, model, hw), threads, net_cfg)
+            log.info("depth network %s from %s (input %dx%d, onnxruntime)", net_cfg.arch, p, *hw)
+            return pred
+        except (DepthError, ImportError, OSError, RuntimeError) as e:
+            if backend == "onnxruntime":
+                raise DepthError(f"{p}: cannot run on onnxruntime ({str(e).splitlines()[0][:160]})") from None
+            log.warning("%s: running the depth network on torch, not onnxruntime (%s)", p, str(e).splitlines()[0][:160])
+    log.info("depth network %s from %s (input %dx%d, torch)", net_cfg.arch, p, *hw)
+    return DepthNetPredictor(model, hw, threads, net_cfg)
 
 
 # ----------------------------------------------------------------------------------------------

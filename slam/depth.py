@@ -67,6 +67,11 @@ class DepthConfig(BaseModel):
     """``auto`` on a dataset with neither depth nor stereo (and no ``weights``) picks the shipped network
     instead of mono. Off: on KITTI 07 frames 0-159 the shipped network tracked worse than mono
     (ATE Sim(3) 0.60 m at scale 1.36 against 0.40 m; weights/MODEL_CARD.md)."""
+    net_backend: Literal["auto", "torch", "onnxruntime"] = "auto"
+    """``source: net``: what runs the network. auto: onnxruntime when it is installed (the checkpoint
+    is exported once, checked against torch and cached in ``~/.cache/semslam/onnx``), else torch;
+    the shipped network takes 17.8 ms a frame on onnxruntime against 36.6 ms on torch (one thread,
+    ``semslam bench depth --onnx weights/depth_mobilenet_kitti.pth``)."""
     net_keyframes_only: bool = False
     """``source: net``: run the network only on frames that become keyframes (and the first one);
     frames between them track on reprojection against the map, without a depth term (Issue 13:

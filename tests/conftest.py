@@ -4,6 +4,7 @@ import hashlib
 import os
 import socket
 import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,6 +14,8 @@ import pytest
 # No test downloads anything: weights are looked up offline (subprocesses inherit this), and any
 # connection beyond the loopback interface fails loudly (the weights tests serve files on 127.0.0.1).
 os.environ["SEMSLAM_OFFLINE"] = "1"
+# Depth checkpoints the tests make are exported for onnxruntime into a folder of this session, not ~/.cache.
+os.environ.setdefault("SEMSLAM_ONNX_CACHE", tempfile.mkdtemp(prefix="semslam-onnx-"))
 _LOOPBACK = ("127.0.0.1", "::1", "localhost")
 _real_connect, _real_connect_ex = socket.socket.connect, socket.socket.connect_ex
 

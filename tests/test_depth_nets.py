@@ -4,6 +4,7 @@ checkpoints, ONNX export, sparse triangulated depth, augmentation and depth warp
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -231,7 +232,7 @@ def test_load_depth_predictor_round_trip(tmp_path: Path, net_cfg):
     from slam.depth import DepthPredictor
 
     model = _save_tiny(tmp_path / "d.pth", net_cfg)
-    pred = load_depth_predictor(str(tmp_path / "d.pth"))
+    pred = load_depth_predictor(str(tmp_path / "d.pth"), backend="torch")
     assert isinstance(pred, DepthNetPredictor) and isinstance(pred, DepthPredictor)
     assert pred.input_hw == (48, 64) and pred.num_threads == 1
     rgb = np.random.default_rng(0).integers(0, 255, (75, 101, 3), dtype=np.uint8)
@@ -262,7 +263,7 @@ def test_packed_checkpoint_is_half_and_predicts_like_the_original(tmp_path: Path
     ckpt = read_checkpoint(packed)
     assert ckpt["optimizer"] is None and {v.dtype for v in ckpt["model"].values() if v.is_floating_point()} == {torch.float16}
     assert packed.stat().st_size < 0.6 * (tmp_path / "d.pth").stat().st_size
-    pred = load_depth_predictor(str(packed))
+    pred = load_depth_predictor(str(packed), backend="torch")
     assert all(p.dtype == torch.float32 for p in pred.model.parameters())
     rgb = np.random.default_rng(1).integers(0, 255, (48, 64, 3), dtype=np.uint8)
     ref = DepthNetPredictor(model, (48, 64), 1).predict(rgb)
@@ -277,7 +278,7 @@ def test_shipped_default_weights_load_and_predict(tmp_path: Path):
     path = default_depth_weights()
     assert path is not None, "weights/depth_mobilenet_kitti.pth is missing from the checkout"
     assert path.stat().st_size < 10e6
-    pred = load_depth_predictor(str(path))
+    pred = load_depth_predictor(str(path), backend="torch")
     assert pred.net_cfg.arch == "mobilenet_v2" and pred.input_hw == (128, 416)
     assert all(p.dtype == torch.float32 for p in pred.model.parameters())
     # A road-like image: bright sky above a darker, textured ground. The net is metric for
@@ -321,10 +322,45 @@ def test_onnx_export_matches_torch(tmp_path: Path, net_cfg):
     _save_tiny(tmp_path / "d.pth", net_cfg, hw=(64, 96))
     path = export_onnx(tmp_path / "d.pth", tmp_path / "d.onnx")
     onnx_pred = load_depth_predictor(str(path), num_threads=1)
-    torch_pred = load_depth_predictor(str(tmp_path / "d.pth"))
+    torch_pred = load_depth_predictor(str(tmp_path / "d.pth"), backend="torch")
     assert onnx_pred.input_hw == (64, 96)
     rgb = np.random.default_rng(1).integers(0, 255, (64, 96, 3), dtype=np.uint8)
     np.testing.assert_allclose(onnx_pred.predict(rgb), torch_pred.predict(rgb), atol=1e-4, rtol=1e-4)
+
+
+def test_auto_backend_runs_a_cached_onnx_export(tmp_path: Path, monkeypatch, caplog):
+    """backend auto: a checkpoint runs on onnxruntime through an export made once and cached under
+    its sha256 (a second load reuses the file, a changed checkpoint gets a new one); its depth is
+    torch's; without onnxruntime it falls back to torch with a warning, and backend onnxruntime
+    then is one error."""
+    pytest.importorskip("onnx", reason="onnx is not installed (needed by the ONNX export)")
+    pytest.importorskip("onnxruntime", reason="onnxruntime is not installed")
+    from nets.depth import OnnxDepthPredictor, onnx_cache_dir
+
+    monkeypatch.setenv("SEMSLAM_ONNX_CACHE", str(tmp_path / "cache"))
+    assert onnx_cache_dir() == tmp_path / "cache"
+    model = _save_tiny(tmp_path / "d.pth", TINY_MB, hw=(64, 96))
+    pred = load_depth_predictor(str(tmp_path / "d.pth"))
+    assert isinstance(pred, OnnxDepthPredictor) and pred.net_cfg.arch == "mobilenet_v2" and pred.num_threads == 1
+    (cached,) = (tmp_path / "cache").glob("d-*-64x96.onnx")
+    stamp = cached.stat().st_mtime_ns
+    rgb = np.random.default_rng(2).integers(0, 255, (70, 100, 3), dtype=np.uint8)
+    np.testing.assert_allclose(pred.predict(rgb), DepthNetPredictor(model, (64, 96), 1).predict(rgb), rtol=1e-4)
+    assert pred.cost_summary()["backend"] == "onnxruntime" and pred.cost_summary()["calls"] == 1
+    load_depth_predictor(str(tmp_path / "d.pth"))
+    assert cached.stat().st_mtime_ns == stamp and len(list((tmp_path / "cache").iterdir())) == 1
+    with torch.no_grad():  # retrained: other weights, other sha256
+        next(model.parameters()).add_(0.01)
+    save_checkpoint(tmp_path / "d.pth", model, TINY_MB, PredictorConfig(input_hw=(64, 96), num_threads=1))
+    load_depth_predictor(str(tmp_path / "d.pth"))
+    assert len(list((tmp_path / "cache").glob("d-*.onnx"))) == 2
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # "not installed"
+    monkeypatch.setenv("SEMSLAM_ONNX_CACHE", str(tmp_path / "cache2"))
+    with caplog.at_level("WARNING"):
+        assert isinstance(load_depth_predictor(str(tmp_path / "d.pth")), DepthNetPredictor)
+    assert "running the depth network on torch" in caplog.text and "onnxruntime" in caplog.text
+    with pytest.raises(DepthError, match="cannot run on onnxruntime"):
+        load_depth_predictor(str(tmp_path / "d.pth"), backend="onnxruntime")
 
 
 # ----------------------------------------------------------------------------------------------
