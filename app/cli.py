@@ -625,6 +625,7 @@ def _from_run_config(run_dir: Path, config: Optional[Path], sets: list[str]):
 
     import yaml
 
+    from nets.depth_data import tracked_frames
     from nets.train_depth import TrainDepthConfig
     from slam.errors import ConfigError
     from slam.paths import default_depth_weights
@@ -635,8 +636,7 @@ def _from_run_config(run_dir: Path, config: Optional[Path], sets: list[str]):
     run = yaml.safe_load((run_dir / "config.yaml").read_text())
     metrics = json.loads((run_dir / "metrics.json").read_text()) if (run_dir / "metrics.json").is_file() else {}
     d = run["dataset"]
-    frames = [int(line.split(",", 1)[0]) for line in (run_dir / "timings.csv").read_text().splitlines()[1:]
-              if line.split(",")[1:2] and line.split(",")[1] in ("INIT", "OK", "RELOCALIZED")]
+    frames = sorted(tracked_frames(run_dir))
     if len(frames) < 10:
         raise ConfigError(f"--from-run {run_dir}: the run tracked {len(frames)} frames; fine-tuning needs at least 10")
     init = metrics.get("depth_weights") or (str(default_depth_weights()) if default_depth_weights() else None)

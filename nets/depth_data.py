@@ -109,25 +109,37 @@ class DepthSample:
     name: str = ""
 
 
+TRACKED_STATES = ("INIT", "OK", "RELOCALIZED")
+"""``timings.csv`` states of a frame with a tracked pose."""
+
+
+def tracked_frames(run_dir: str | Path) -> dict[int, int]:
+    """Frame index -> its row in the run's ``poses_kitti.txt`` (row k of both files is the same
+    frame), for the frames a semslam run in ``run_dir`` tracked (``timings.csv`` state)."""
+    timings = Path(run_dir) / "timings.csv"
+    if not timings.is_file():
+        raise DatasetError(f"{timings}: not found; expected a semslam results folder")
+    rows = [line.split(",", 2) for line in timings.read_text().splitlines()[1:] if line.strip()]
+    return {int(r[0]): k for k, r in enumerate(rows) if len(r) > 1 and r[1] in TRACKED_STATES}
+
+
 def run_poses(run_dir: str | Path, frames: range) -> np.ndarray:
     """T_world_cam (len(frames), 4, 4) of ``frames`` as the semslam run in ``run_dir`` tracked them
-    (``poses_kitti.txt`` row k is ``timings.csv`` row k's frame index). Frames the run has no pose
-    for (before its initialisation, or lost) are an error naming them."""
+    (``tracked_frames``). Frames the run has no pose for (before its initialisation, or lost) are an
+    error naming them."""
     from slam.metrics import read_kitti
 
     run_dir = Path(run_dir)
-    poses_file, timings = run_dir / "poses_kitti.txt", run_dir / "timings.csv"
-    for f in (poses_file, timings):
-        if not f.is_file():
-            raise DatasetError(f"{f}: not found; expected a semslam results folder")
+    poses_file = run_dir / "poses_kitti.txt"
+    if not poses_file.is_file():
+        raise DatasetError(f"{poses_file}: not found; expected a semslam results folder")
+    rows = tracked_frames(run_dir)
     P = read_kitti(poses_file)
-    rows = [line.split(",", 2) for line in timings.read_text().splitlines()[1:] if line.strip()]
-    by_index = {int(r[0]): (k, r[1]) for k, r in enumerate(rows) if k < len(P)}
-    missing = [i for i in frames if i not in by_index or by_index[i][1] not in ("INIT", "OK", "RELOCALIZED")]
+    missing = [i for i in frames if rows.get(i, len(P)) >= len(P)]
     if missing:
         raise DatasetError(f"{run_dir}: the run has no tracked pose for {len(missing)} of frames "
                            f"{frames.start}-{frames.stop - 1} (first: {missing[0]}); pick start/stop inside what it tracked")
-    return P[[by_index[i][0] for i in frames]]
+    return P[[rows[i] for i in frames]]
 
 
 def load_source(cfg: DepthSourceConfig, with_neighbours: bool = False, cache_dir: str | Path | None = None) -> list[DepthSample]:

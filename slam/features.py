@@ -119,14 +119,19 @@ def extract_features(extractor: OrbExtractor, rgb: np.ndarray, depth_m: np.ndarr
         uv = cv2.undistortPoints(uv_raw.reshape(-1, 1, 2), camera.K, camera.dist, P=camera.K).reshape(n, 2).astype(np.float64)
     else:
         uv = uv_raw.astype(np.float64)
-    if depth_m is not None and n:
-        h, w = depth_m.shape
-        ui = np.clip(np.rint(uv_raw[:, 0]).astype(int), 0, w - 1)
-        vi = np.clip(np.rint(uv_raw[:, 1]).astype(int), 0, h - 1)
-        d = depth_m[vi, ui].astype(np.float32)
-    else:
-        d = np.zeros(n, np.float32)
+    d = depth_at_keypoints(depth_m, uv_raw) if depth_m is not None else np.zeros(n, np.float32)
     return Features(uv=uv, uv_raw=uv_raw, octave=octave, desc=desc, depth_m=d, xyz_cam=backproject(uv, d, camera.K))
+
+
+def depth_at_keypoints(depth_m: np.ndarray, uv_raw: np.ndarray) -> np.ndarray:
+    """The depth map's value at each keypoint (nearest pixel, clipped to the image).
+
+    depth_m: (H, W) float32 metres, 0 = invalid; uv_raw: (N, 2) keypoint pixels as detected
+    (distorted, registered to the depth map). Returns (N,) float32 metres."""
+    h, w = depth_m.shape
+    ui = np.clip(np.rint(uv_raw[:, 0]).astype(int), 0, w - 1)
+    vi = np.clip(np.rint(uv_raw[:, 1]).astype(int), 0, h - 1)
+    return depth_m[vi, ui].astype(np.float32)
 
 
 def backproject(uv: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> np.ndarray:

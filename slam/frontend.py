@@ -27,7 +27,8 @@ from scipy.spatial import cKDTree
 
 from slam.concurrency import MapLock
 from slam.errors import DepthError
-from slam.features import FeatureConfig, Features, OrbExtractor, backproject, extract_features, hamming, select_matches
+from slam.features import (FeatureConfig, Features, OrbExtractor, backproject, depth_at_keypoints, extract_features, hamming,
+                           select_matches)
 from slam.initializer import InitializerConfig, TwoViewInitializer
 from slam.geometry import T_to_rvec_tvec, inv_se3, project, rotation_angle_deg, rvec_tvec_to_T, transform
 from slam.local_mapping import DepthKind, LocalMapper, LocalMappingConfig
@@ -220,9 +221,7 @@ class Frontend:
         if self._depth_fn is not None:
             depth_m = None
         if self.keypoint_depth is None:
-            if depth_m is not None and self.depth_scale != 1.0:
-                depth_m = depth_m * np.float32(self.depth_scale)
-            feats = extract_features(self.extractor, rgb, depth_m, self.camera)
+            feats = extract_features(self.extractor, rgb, self.scaled_depth(depth_m), self.camera)
             timings["features"] = _ms(t0)
         else:
             if rgb_right is None:
@@ -232,7 +231,7 @@ class Frontend:
             timings["features"] = _ms(t0)
             t0 = time.perf_counter()
             d = self.keypoint_depth(gray, cv2.cvtColor(rgb_right, cv2.COLOR_RGB2GRAY), feats)
-            feats.depth_m = d * np.float32(self.depth_scale) if self.depth_scale != 1.0 else d
+            feats.depth_m = self.scaled_depth(d)
             feats.xyz_cam = backproject(feats.uv, feats.depth_m, self.K)
             timings["stereo"] = _ms(t0)
         if self.before_map_access is not None:
@@ -476,20 +475,21 @@ class Frontend:
         self._T_last = T_pred
         return FrameResult(index, timestamp_s, T_pred, "LOST", 0, 0, feats.uv, np.zeros(len(feats), bool), timings_ms=timings)
 
+    def scaled_depth(self, depth_m: np.ndarray | None) -> np.ndarray | None:
+        """Depth from the source in the map's current scale (``depth_scale``: a Sim(3) loop correction
+        rescales the map, and all later depth with it)."""
+        if depth_m is None or self.depth_scale == 1.0:
+            return depth_m
+        return depth_m * np.float32(self.depth_scale)
+
     # ----------------------------------------------------------------- mapping
     def _lazy_depth(self, feats: Features, timings: dict) -> None:
         """Fill the keypoint depths of ``feats`` from the frame's depth function (when ``track`` got one)."""
         if self._depth_fn is None or self.lazy_depth is not None:
             return
         t0 = time.perf_counter()
-        d = self._depth_fn()
-        if self.depth_scale != 1.0:
-            d = d * np.float32(self.depth_scale)
-        self.lazy_depth = d
-        h, w = d.shape
-        ui = np.clip(np.rint(feats.uv_raw[:, 0]).astype(int), 0, w - 1)
-        vi = np.clip(np.rint(feats.uv_raw[:, 1]).astype(int), 0, h - 1)
-        feats.depth_m = d[vi, ui].astype(np.float32)
+        self.lazy_depth = self._depth_fn()
+        feats.depth_m = self.scaled_depth(depth_at_keypoints(self.lazy_depth, feats.uv_raw))
         feats.xyz_cam = backproject(feats.uv, feats.depth_m, self.K)
         timings["depth_keyframe"] = _ms(t0)
 

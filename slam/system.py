@@ -131,9 +131,7 @@ class SlamSystem:
         t_depth = (time.perf_counter() - t0) * 1000.0
         result = self.frontend.track(frame.index, frame.timestamp_s, frame.rgb, depth, frame.rgb_right)
         if lazy:
-            depth = self.frontend.lazy_depth
-            if depth is not None and self.frontend.depth_scale != 1.0:
-                depth = depth / np.float32(self.frontend.depth_scale)  # as the source gave it (scaled below)
+            depth = self.frontend.lazy_depth  # as the source gave it (scaled below)
             t_depth = result.timings_ms.pop("depth_keyframe", 0.0)
         result.timings_ms = {"depth": t_depth, **result.timings_ms}
         if self.frontend.mono and self.frontend.init_reference_index == frame.index:
@@ -145,8 +143,7 @@ class SlamSystem:
         if result.keyframe_id is not None:
             kf = self.frontend.keyframes[result.keyframe_id]
             # Listeners see depth in the map's current scale (a Sim(3) correction rescales it).
-            depth_kf = depth if depth is None or self.frontend.depth_scale == 1.0 else depth * np.float32(self.frontend.depth_scale)
-            self._keyframe(kf, frame, depth_kf, result)
+            self._keyframe(kf, frame, self.frontend.scaled_depth(depth), result)
         return result, depth
 
     def _keyframe(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None, result: FrameResult) -> None:
