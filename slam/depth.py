@@ -65,8 +65,10 @@ class DepthConfig(BaseModel):
     (trained on KITTI 06, see weights/MODEL_CARD.md); false: ``net`` needs ``weights``."""
     auto_shipped_net: bool = False
     """``auto`` on a dataset with neither depth nor stereo (and no ``weights``) picks the shipped network
-    instead of mono. Off: on KITTI 07 frames 0-159 the shipped network tracked worse than mono
-    (ATE Sim(3) 0.60 m at scale 1.36 against 0.40 m; weights/MODEL_CARD.md)."""
+    instead of mono. Off by default: the network knows KITTI's camera and roads only (trained on KITTI
+    06), and gives other cameras and indoor scenes KITTI-scaled depth. ``configs/kitti_mono.yaml``
+    turns it on: there, on KITTI 07 frames 0-159, it gives ATE Sim(3) 0.24-0.34 m at scale 0.87-0.89
+    against mono's 0.38-0.48 m (weights/MODEL_CARD.md)."""
     net_backend: Literal["auto", "torch", "onnxruntime"] = "auto"
     """``source: net``: what runs the network. auto: onnxruntime when it is installed (the checkpoint
     is exported once, checked against torch and cached in ``~/.cache/semslam/onnx``), else torch;
