@@ -10,7 +10,7 @@ dataset:
 slam:
   depth:
     source: auto  # --depth-weights W: that net; else the shipped net (below); a stereo sequence: its pair; --depth mono: none
-    auto_shipped_net: true  # KITTI 07 frames 0-159: ATE Sim(3) 0.24-0.34 m, scale 0.87-0.89, against mono's 0.38-0.48 m
+    auto_shipped_net: true  # KITTI 07, five start frames: ATE Sim(3) median 0.29 m (scale 0.83) against mono's 0.42 m
     max_depth_m: 40.0
   frontend:
     kf_min_translation_m: 1.5  # the car moves ~1 m a frame: 0.5 m made 128 keyframes of 160 frames (net: ATE Sim(3) 0.392 m); 1.5 m gives 74 (0.339 m on torch, 0.245 m on onnxruntime)

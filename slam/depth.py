@@ -67,8 +67,8 @@ class DepthConfig(BaseModel):
     """``auto`` on a dataset with neither depth nor stereo (and no ``weights``) picks the shipped network
     instead of mono. Off by default: the network knows KITTI's camera and roads only (trained on KITTI
     06), and gives other cameras and indoor scenes KITTI-scaled depth. ``configs/kitti_mono.yaml``
-    turns it on: there, on KITTI 07 frames 0-159, it gives ATE Sim(3) 0.24-0.34 m at scale 0.87-0.89
-    against mono's 0.38-0.48 m (weights/MODEL_CARD.md)."""
+    turns it on: there, on KITTI 07 frames 0-159 started at frames 0-4, it gives ATE Sim(3) median
+    0.29 m at scale 0.83, against mono's 0.42 m (weights/MODEL_CARD.md)."""
     net_backend: Literal["auto", "torch", "onnxruntime"] = "auto"
     """``source: net``: what runs the network. auto: onnxruntime when it is installed (the checkpoint
     is exported once, checked against torch and cached in ``~/.cache/semslam/onnx``), else torch;
