@@ -17,9 +17,8 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from slam.errors import EvaluationError
+from slam.errors import DatasetError, EvaluationError
 from slam.metrics import AlignMode, _rpe_errors, align, associate, ate, evaluate, read_kitti, read_tum
 
 TrajectoryFormat = Literal["auto", "tum", "kitti", "euroc"]
@@ -51,20 +50,14 @@ def detect_format(path: str | os.PathLike) -> str:
 
 
 def read_euroc(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """EuRoC CSV -> (timestamps_s (N,) float64, poses (N, 4, 4) float64 T_world_body)."""
-    p = Path(path)
+    """EuRoC CSV -> (timestamps_s (N,) float64, poses (N, 4, 4) float64 T_world_body): the EuRoC
+    loader's reader (``read_asl_groundtruth``), its errors as ``EvaluationError``."""
+    from slam.datasets.euroc import read_asl_groundtruth
+
     try:
-        rows = np.loadtxt(p, delimiter=",", comments="#", ndmin=2)
-    except ValueError as e:
-        raise EvaluationError(f"{p}: not a EuRoC CSV ({e})") from None
-    if rows.shape[0] == 0 or rows.shape[1] < 8:
-        raise EvaluationError(f"{p}: expected at least 8 columns (timestamp ns, p xyz, q wxyz), found {rows.shape[1]}")
-    t = rows[:, 0] * 1e-9
-    poses = np.tile(np.eye(4), (len(rows), 1, 1))
-    quat_wxyz = rows[:, 4:8]
-    poses[:, :3, :3] = Rotation.from_quat(quat_wxyz[:, [1, 2, 3, 0]]).as_matrix()
-    poses[:, :3, 3] = rows[:, 1:4]
-    return t, poses
+        return read_asl_groundtruth(Path(path))
+    except DatasetError as e:
+        raise EvaluationError(str(e)) from None
 
 
 def read_trajectory(path: str | os.PathLike, fmt: TrajectoryFormat = "auto") -> tuple[np.ndarray | None, np.ndarray, str]:
