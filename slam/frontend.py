@@ -66,6 +66,10 @@ class FrontendConfig(BaseModel):
     """RANSAC iterations."""
     min_inliers: int = Field(25, ge=6)
     """Fewer inliers than this means tracking failed for the frame."""
+    reloc_min_inliers: int = Field(50, ge=6)
+    """A relocalisation after a tracking failure (against the local map or any keyframe) needs this
+    many inliers (ORB-SLAM's Relocalization: 50). With 42, KITTI 07 mono from frame 3 relocalised frame 31 behind frame 30, and the keyframe
+    made there shrank the map's scale five-fold (ATE Sim(3) 2.78 m)."""
     local_keyframes: int = Field(15, ge=1)
     """The local map of tracking: points of the newest keyframe and its covisible keyframes, this many in all."""
     kf_max_frames: int = Field(10, ge=1)
@@ -266,7 +270,7 @@ class Frontend:
         state = "OK"
         if result is None:
             t0 = time.perf_counter()
-            result = None if T_pred is None else self._relocalize(feats)
+            result = None if T_pred is None else self._relocalize(feats, self.cfg.reloc_min_inliers)
             if result is None and self.relocalizer is not None:
                 result = self._relocalize_global(rgb, feats, timings)
             timings["relocalize"] = _ms(t0)
@@ -310,8 +314,9 @@ class Frontend:
 
     # ----------------------------------------------------------------- tracking
     def _track_local_map(self, feats: Features, T_pred: np.ndarray, timings: dict,
-                         skip_first_pass: bool = False) -> tuple[np.ndarray, _Matches, int] | None:
-        """Projection matching + PnP RANSAC + refinement; None when too few inliers.
+                         skip_first_pass: bool = False, min_inliers: int | None = None) -> tuple[np.ndarray, _Matches, int] | None:
+        """Projection matching + PnP RANSAC + refinement; None with fewer than ``min_inliers``
+        (default: the config's) inliers at the end.
 
         ``skip_first_pass``: ``T_pred`` is already a measured pose; go straight to the tight second pass.
         """
@@ -321,7 +326,7 @@ class Frontend:
             T_cw = inv_se3(T_pred)
             timings.setdefault("matching", 0.0)
             timings.setdefault("refine", 0.0)
-            return self._second_pass(feats, local, T_cw, timings)
+            return self._second_pass(feats, local, T_cw, timings, min_inliers)
         t0 = time.perf_counter()
         matches, visible = self._match_by_projection(feats, local, T_pred, cfg.match_radius_px)
         timings["matching"] = _ms(t0)
@@ -346,9 +351,10 @@ class Frontend:
         T_cw, _ = self._refine_robust(rvec_tvec_to_T(rvec, tvec), matches.pt[inl], feats, matches.kp[inl])
         timings["refine"] = _ms(t0)
 
-        return self._second_pass(feats, local, T_cw, timings)
+        return self._second_pass(feats, local, T_cw, timings, min_inliers)
 
-    def _second_pass(self, feats: Features, local: np.ndarray, T_cw: np.ndarray, timings: dict) -> tuple[np.ndarray, _Matches, int] | None:
+    def _second_pass(self, feats: Features, local: np.ndarray, T_cw: np.ndarray, timings: dict,
+                     min_inliers: int | None = None) -> tuple[np.ndarray, _Matches, int] | None:
         """More matches with a tight radius around the projections under ``T_cw``, then refinement."""
         cfg = self.cfg
         t0 = time.perf_counter()
@@ -359,7 +365,7 @@ class Frontend:
         timings["refine"] += _ms(t0)
         n_matches = len(matches)
         matches = _Matches(matches.kp[keep], matches.pt[keep])
-        if len(matches) < cfg.min_inliers:
+        if len(matches) < (min_inliers or cfg.min_inliers):
             return None
         self.map.n_visible[visible] += 1
         self.map.n_found[matches.pt] += 1
@@ -412,9 +418,11 @@ class Frontend:
         pi, ki = select_matches(pi, ki, dist, cfg.max_hamming, cfg.ratio)
         return _Matches(ki, point_ids[pi]), point_ids
 
-    def _relocalize(self, feats: Features) -> tuple[np.ndarray, _Matches, int] | None:
-        """Match descriptors against the points of recent keyframes without a pose prior, then PnP RANSAC."""
+    def _relocalize(self, feats: Features, min_inliers: int | None = None) -> tuple[np.ndarray, _Matches, int] | None:
+        """Match descriptors against the points of recent keyframes without a pose prior, then PnP RANSAC;
+        None with fewer than ``min_inliers`` (default ``min_inliers`` of the config) inliers."""
         cfg = self.cfg
+        need = min_inliers or cfg.min_inliers
         ids = self._local_point_ids()
         if len(ids) < cfg.min_inliers or len(feats) < cfg.min_inliers:
             return None
@@ -436,7 +444,7 @@ class Frontend:
             return None
         inl = inl.reshape(-1)
         T_cw, keep = self._refine_robust(rvec_tvec_to_T(rvec, tvec), pt[inl], feats, kp[inl])
-        if keep.sum() < cfg.min_inliers:
+        if keep.sum() < need:
             return None
         return inv_se3(T_cw), _Matches(kp[inl][keep], pt[inl][keep]), len(kp)
 
@@ -446,7 +454,7 @@ class Frontend:
         ref = self.ref_kf_id
         for kf_id, T in self.relocalizer.hypotheses(rgb, feats):
             self.ref_kf_id = kf_id
-            res = self._track_local_map(feats, T, timings)
+            res = self._track_local_map(feats, T, timings, min_inliers=self.cfg.reloc_min_inliers)
             if res is not None:
                 self.relocalized_into = kf_id
                 self.map_id = self.keyframes[kf_id].map_id
