@@ -65,6 +65,12 @@ class DepthSourceConfig(BaseModel):
     """posed: a semslam results folder whose tracked (loop-corrected) poses replace the dataset's
     ground truth (``semslam train depth --from-run``: depth learnt from the user's own video). Its
     frames must cover [start, stop); the depths then have the run's scale."""
+    scale_to_network: str | None = None
+    """posed: a depth network (checkpoint path) that sets each frame's scale: the frame's sparse
+    depths (and its neighbours' translations) are multiplied by the median ratio of the network's
+    depth to them, so the structure comes from the poses and the scale from the network.
+    ``--from-run`` sets it to the network the run used: a run's poses carry its scale drift (KITTI
+    07: 15 % too long), which the network would otherwise learn."""
     photometric_neighbours: tuple[int, ...] = (-1, 1)
     """posed: frame offsets of the source images for the photometric loss (used when its weight > 0)."""
 
@@ -193,17 +199,43 @@ def load_source(cfg: DepthSourceConfig, with_neighbours: bool = False, cache_dir
                 cache.parent.mkdir(parents=True, exist_ok=True)
                 np.savez_compressed(cache, **{f"f{k}": p for k, p in enumerate(points)})
         T_cam_world = np.linalg.inv(poses)
+        teacher = None
+        if cfg.scale_to_network:
+            from nets.depth import load_depth_predictor
+
+            teacher = load_depth_predictor(cfg.scale_to_network)
+        scales = []
         for k in range(0, len(frames), cfg.step):
+            pts = points[k].copy()
+            s = 1.0
+            if teacher is not None and len(pts):
+                s = _median_scale(teacher.predict(rgbs[k]), pts)
+                pts[:, 2] *= s
+                scales.append(s)
             nb = []
             if with_neighbours:
                 for o in cfg.photometric_neighbours:
                     if 0 <= k + o < len(frames):
-                        nb.append((rgbs[k + o], T_cam_world[k + o] @ poses[k]))
-            pts = points[k]
+                        T = T_cam_world[k + o] @ poses[k]
+                        T[:3, 3] *= s  # the neighbour's motion in the frame's new scale
+                        nb.append((rgbs[k + o], T))
             pts = pts[(pts[:, 2] >= cfg.min_depth_m) & (pts[:, 2] <= cfg.max_depth_m)]
             samples.append(DepthSample(rgbs[k], K, points=pts, neighbours=nb, name=f"{tag}/{cfg.start + k}"))
         log.info("%s: %d frames, %.0f sparse depths per frame", tag, len(samples), np.mean([len(s.points) for s in samples]))
+        if scales:
+            log.info("%s: sparse depths scaled to %s: median factor %.3f (%.3f-%.3f)", tag, cfg.scale_to_network,
+                     np.median(scales), min(scales), max(scales))
     return samples
+
+
+def _median_scale(depth_m: np.ndarray, pts: np.ndarray) -> float:
+    """Median of depth_m (H, W) at the sparse points pts (N, 3: u, v, depth) over their depth; 1 if none is valid."""
+    h, w = depth_m.shape
+    u = np.clip(np.rint(pts[:, 0]).astype(int), 0, w - 1)
+    v = np.clip(np.rint(pts[:, 1]).astype(int), 0, h - 1)
+    d = depth_m[v, u]
+    ok = (d > 0) & (pts[:, 2] > 0) & np.isfinite(d)
+    return float(np.median(d[ok] / pts[ok, 2])) if ok.any() else 1.0
 
 
 # ----------------------------------------------------------------------------------------------

@@ -45,6 +45,32 @@ def test_from_run_config_takes_the_runs_data_and_poses(run_dir):
     assert cfg.init_weights == str(shipped)
 
 
+def test_sparse_depths_take_the_networks_scale(run_dir):
+    """scale_to_network (what --from-run sets): each frame's sparse depths are scaled so that their
+    median ratio to the network's depth is 1; the run's own scale is gone, its structure kept."""
+    shipped = default_depth_weights()
+    if shipped is None:
+        pytest.skip("weights/depth_mobilenet_kitti.pth is not in this checkout")
+    from nets.depth import load_depth_predictor
+    from nets.depth_data import DepthSourceConfig, _median_scale, load_source
+
+    base = dict(kind="posed", loader="synthetic", options={"n_frames": 24, "width": 320, "height": 240}, start=4,
+                stop=24, step=8, poses_from=str(run_dir), min_depth_m=0.01, max_depth_m=1e4,  # frames 4, 12, 20
+                sparse={"baselines_m": (0.2, 0.4), "min_depth_m": 0.1})
+    plain = load_source(DepthSourceConfig(**base))
+    scaled = load_source(DepthSourceConfig(**base, scale_to_network=str(shipped)))
+    net = load_depth_predictor(str(shipped))
+    assert len(plain) == len(scaled) == 3
+    for a, b in zip(plain, scaled):
+        r = _median_scale(net.predict(a.rgb), a.points)
+        assert len(a.points) > 20 and abs(r - 1) > 0.05  # a KITTI network on the room: another scale
+        np.testing.assert_allclose(b.points[:, :2], a.points[:, :2])
+        np.testing.assert_allclose(b.points[:, 2], a.points[:, 2] * r, rtol=1e-5)
+        assert abs(_median_scale(net.predict(b.rgb), b.points) - 1) < 1e-3
+    cfg = __import__("app.cli", fromlist=["_from_run_config"])._from_run_config(run_dir, None, [])
+    assert cfg.train[0].scale_to_network == cfg.init_weights == str(shipped)
+
+
 def test_train_depth_from_run_writes_weights_that_run(run_dir, capsys):
     if default_depth_weights() is None:
         pytest.skip("weights/depth_mobilenet_kitti.pth is not in this checkout")
