@@ -349,13 +349,17 @@ def export_onnx(weights: str | Path, out_path: str | Path, input_hw: tuple[int, 
     (``dynamo=False``: no onnxscript needed), which needs the ``onnx`` package; running the file
     needs ``onnxruntime``.
     """
+    model, _, pred_cfg = model_from_checkpoint(read_checkpoint(weights), str(weights))
+    return _export_model(model, out_path, tuple(input_hw or pred_cfg.input_hw), opset)
+
+
+def _export_model(model: nn.Module, out_path: str | Path, input_hw: tuple[int, int], opset: int = 17) -> Path:
+    """``export_onnx`` of a network already in memory."""
     try:
         import onnx  # noqa: F401
     except ImportError:
         raise DepthError("ONNX export needs the onnx package, which is not installed (pip install onnx)") from None
-    ckpt = read_checkpoint(weights)
-    model, _, pred_cfg = model_from_checkpoint(ckpt, str(weights))
-    h, w = input_hw or pred_cfg.input_hw
+    h, w = input_hw
     wrapper = _OnnxWrapper(model).eval()
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
@@ -394,7 +398,7 @@ def _onnx_export_for(path: Path, model: nn.Module, input_hw: tuple[int, int]) ->
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
-        cand = export_onnx(path, Path(tmp) / out.name, input_hw)
+        cand = _export_model(model, Path(tmp) / out.name, input_hw)
         rgb = np.random.default_rng(0).integers(0, 255, (*input_hw, 3), dtype=np.uint8)
         ref = DepthNetPredictor(model, input_hw, 1).predict(rgb)
         got = OnnxDepthPredictor(cand, 1).predict(rgb)

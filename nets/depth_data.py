@@ -187,7 +187,8 @@ def load_source(cfg: DepthSourceConfig, with_neighbours: bool = False, cache_dir
         rgbs = [ds[i].rgb for i in frames]
         cache = None
         if cache_dir is not None:
-            key = hashlib.sha1((cfg.model_dump_json() + ds.description).encode()).hexdigest()[:12]
+            # The cached depths are the triangulated ones, before any scale_to_network.
+            key = hashlib.sha1((cfg.model_dump_json(exclude={"scale_to_network"}) + ds.description).encode()).hexdigest()[:12]
             cache = Path(cache_dir) / f"sparse_depth_{key}.npz"
         if cache is not None and cache.is_file():
             with np.load(cache) as z:
@@ -230,10 +231,9 @@ def load_source(cfg: DepthSourceConfig, with_neighbours: bool = False, cache_dir
 
 def _median_scale(depth_m: np.ndarray, pts: np.ndarray) -> float:
     """Median of depth_m (H, W) at the sparse points pts (N, 3: u, v, depth) over their depth; 1 if none is valid."""
-    h, w = depth_m.shape
-    u = np.clip(np.rint(pts[:, 0]).astype(int), 0, w - 1)
-    v = np.clip(np.rint(pts[:, 1]).astype(int), 0, h - 1)
-    d = depth_m[v, u]
+    from slam.features import depth_at_keypoints
+
+    d = depth_at_keypoints(depth_m, pts[:, :2])
     ok = (d > 0) & (pts[:, 2] > 0) & np.isfinite(d)
     return float(np.median(d[ok] / pts[ok, 2])) if ok.any() else 1.0
 

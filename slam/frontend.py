@@ -68,8 +68,9 @@ class FrontendConfig(BaseModel):
     """Fewer inliers than this means tracking failed for the frame."""
     reloc_min_inliers: int = Field(50, ge=6)
     """A relocalisation after a tracking failure (against the local map or any keyframe) needs this
-    many inliers (ORB-SLAM's Relocalization: 50). With 42, KITTI 07 mono from frame 3 relocalised frame 31 behind frame 30, and the keyframe
-    made there shrank the map's scale five-fold (ATE Sim(3) 2.78 m)."""
+    many inliers (ORB-SLAM's Relocalization: 50). With 42, KITTI 07 mono from frame 3 relocalised
+    frame 31 behind frame 30, and the keyframe made there shrank the map's scale five-fold (ATE
+    Sim(3) 2.78 m)."""
     local_keyframes: int = Field(15, ge=1)
     """The local map of tracking: points of the newest keyframe and its covisible keyframes, this many in all."""
     kf_max_frames: int = Field(10, ge=1)

@@ -67,7 +67,9 @@ def test_sparse_depths_take_the_networks_scale(run_dir):
         np.testing.assert_allclose(b.points[:, :2], a.points[:, :2])
         np.testing.assert_allclose(b.points[:, 2], a.points[:, 2] * r, rtol=1e-5)
         assert abs(_median_scale(net.predict(b.rgb), b.points) - 1) < 1e-3
-    cfg = __import__("app.cli", fromlist=["_from_run_config"])._from_run_config(run_dir, None, [])
+    from app.cli import _from_run_config
+
+    cfg = _from_run_config(run_dir, None, [])
     assert cfg.train[0].scale_to_network == cfg.init_weights == str(shipped)
 
 
