@@ -113,29 +113,29 @@ class OrbVocabulary:
         self.n_train_images, self.n_train_descriptors = int(n_train_images), int(n_train_descriptors)
         self.sources = tuple(str(s) for s in sources)
         """What it was trained on (``name:count`` per image source), when known."""
-        self._centre_bits = _bits(self.centres)
 
     @property
     def n_words(self) -> int:
         return len(self.idf)
 
     def quantize(self, desc: np.ndarray) -> np.ndarray:
-        """Word ids (M,) int64 of descriptors (M, 32) uint8, by descending the tree (DBoW2's transform)."""
+        """Word ids (M,) int64 of descriptors (M, 32) uint8, by descending the tree (DBoW2's transform).
+
+        All descriptors descend one level at a time together: each one's Hamming distances to its
+        node's k children (XOR + popcount), the nearest child taken (the first one on ties).
+        """
         desc = np.asarray(desc, np.uint8)
         if len(desc) == 0:
             return np.zeros(0, np.int64)
-        bits = _bits(desc)
         node = np.zeros(len(desc), np.int64)
         for _ in range(self.levels):
-            inner = self.word_of_node[node] < 0
-            if not inner.any():
+            inner = np.nonzero(self.word_of_node[node] < 0)[0]
+            if not len(inner):
                 break
-            for parent in np.unique(node[inner]):
-                sel = np.nonzero(node == parent)[0]
-                ch = self.children[parent]
-                ch = ch[ch >= 0]
-                d = _hamming_bits(bits[sel], self._centre_bits[ch])
-                node[sel] = ch[np.argmin(d, axis=1)]
+            ch = self.children[node[inner]]  # (m, k), -1 = no child
+            d = np.bitwise_count(desc[inner, None, :] ^ self.centres[np.maximum(ch, 0)]).sum(axis=2, dtype=np.int32)
+            d[ch < 0] = np.iinfo(np.int32).max
+            node[inner] = ch[np.arange(len(inner)), np.argmin(d, axis=1)]
         return self.word_of_node[node].astype(np.int64)
 
     def tf_idf(self, words: np.ndarray) -> np.ndarray:
