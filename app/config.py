@@ -114,6 +114,10 @@ class RunConfig(BaseModel):
     torch_threads: int = Field(1, ge=1)
     """CPU threads for the networks (they run beside the tracker; more threads than cores, or
     sharing cores with other work, makes torch much slower)."""
+    blas_threads: int = Field(1, ge=1)
+    """Threads of numpy's and scipy's BLAS (OpenBLAS) during a run, set with threadpoolctl. The
+    pipeline's own threads already fill the cores, and an idle OpenBLAS thread spins: on KITTI 06
+    stereo (2 cores) one BLAS thread gave 9.9 fps against 8.5-8.7 with two."""
     backend: BackendConfig = BackendConfig()
     """Pose graph and loop verification."""
     map: MapConfig = MapConfig()

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import threadpoolctl
 
 from app.config import RunConfig, dump_config
 from app.results import ResultsWriter, make_run_dir, point_latest
@@ -215,6 +216,7 @@ class Pipeline:
         self.map_stats: dict = {"save_ms": [], "bytes": None}
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(cfg.torch_threads)
+        threadpoolctl.threadpool_limits(cfg.blas_threads, user_api="blas")
         self.viewer = viewer or NullViewer()
         self.trajectory: list[tuple[int, float, np.ndarray]] = []
         """Per frame: (index, timestamp_s, T_world_cam as tracked); corrected poses come from the back end."""
