@@ -46,7 +46,12 @@ class OutputConfig(BaseModel):
     out_dir: str = "results"
     """Root of the results folders: ``<out_dir>/<dataset>-<sequence>/<timestamp>/``."""
     map_every_n_keyframes: int = Field(10, ge=1)
-    """Rewrite ``map_points.npz`` every this-many keyframes (and at the end)."""
+    """Rewrite ``map_points.npz``, the semantic files and ``map.npz`` every this-many keyframes (and
+    at the end), as ``map_write_max_share`` allows."""
+    map_write_max_share: float = Field(0.1, gt=0, le=1)
+    """The semantic files and ``map.npz`` cost more as the map grows: after a write that took t
+    seconds, the next waits at least t * (1 / share - 1) seconds, so they take at most this share
+    of the run (``map_points.npz`` and ``metrics.json`` still follow ``status_every_s``)."""
     status_every_s: float = Field(5.0, gt=0)
     """Rewrite ``metrics.json`` (status "running", counts so far) and, when keyframes were added,
     ``map_points.npz`` at least this often, so a killed run leaves them this fresh (the semantic

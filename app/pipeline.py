@@ -14,6 +14,7 @@ import signal
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -330,6 +331,7 @@ class Pipeline:
                 bar = _progress(progress, len(self.indices))
                 t_flush = time.perf_counter()
                 kf_flushed = 0
+                maps_due = _MapWrites(cfg.output.map_every_n_keyframes, cfg.output.map_write_max_share)
                 frames = self._frames()
                 t_end = time.perf_counter()
                 for i, (frame, depth_pre, t_depth), t_load in frames:
@@ -348,8 +350,9 @@ class Pipeline:
                     writer.frame(result, (time.perf_counter() - t0) * 1000.0, self.system.frontend.map_id)
                     if result.keyframe_id is not None:
                         writer.keyframe(kfs[result.keyframe_id])
-                        if result.keyframe_id % cfg.output.map_every_n_keyframes == 0:
-                            self._write_maps(writer)
+                        if maps_due.due(len(kfs)):
+                            with maps_due.timed(len(kfs)):
+                                self._write_maps(writer)
                             kf_flushed, t_flush = len(kfs), time.perf_counter()
                     summary.n_frames += 1
                     summary.n_lost += result.state == "LOST"
@@ -572,6 +575,32 @@ class _SyncFrames:
 
     def close(self) -> None:
         pass
+
+
+class _MapWrites:
+    """When the whole-map files (semantic files, ``map.npz``) are rewritten during a run: every
+    ``every`` keyframes, and no sooner after the last write than that write's cost allows for
+    ``max_share`` of the run's time. Their cost grows with the map (the semantic map reclusters
+    every point), so a long run writes them less often instead of slowing down (Issue 13: on
+    KITTI 07 the eight writes of 160 frames held the map for about 0.5 s each)."""
+
+    def __init__(self, every: int, max_share: float):
+        self.every, self.max_share = every, max_share
+        self._kf_written: int | None = None
+        self._not_before = 0.0
+
+    def due(self, n_keyframes: int) -> bool:
+        if self._kf_written is None:
+            return True
+        return n_keyframes - self._kf_written >= self.every and time.perf_counter() >= self._not_before
+
+    @contextmanager
+    def timed(self, n_keyframes: int):
+        t0 = time.perf_counter()
+        yield
+        t1 = time.perf_counter()
+        self._kf_written = n_keyframes
+        self._not_before = t1 + (t1 - t0) * (1.0 / self.max_share - 1.0)
 
 
 class _HeldLock:

@@ -56,3 +56,21 @@ def test_sensor_run_on_synthetic_loop_meets_ate_bound(tmp_path):
     s = Pipeline(cfg).run(progress=False)
     assert s.n_lost == 0
     assert s.metrics["trajectory"]["ate_se3"]["rmse"] < 0.02
+
+
+def test_whole_map_writes_keep_to_their_share_of_the_run():
+    """The semantic files and map.npz: the first keyframe, then every N keyframes, but never sooner
+    after a write than its cost allows for the configured share of the run."""
+    import time
+
+    from app.pipeline import _MapWrites
+
+    w = _MapWrites(every=10, max_share=0.1)
+    assert w.due(1)
+    with w.timed(1):
+        time.sleep(0.05)  # a 50 ms write: the next waits at least 0.45 s
+    assert not w.due(5), "only 4 keyframes since the last write"
+    assert not w.due(11), "10 keyframes, but the last write's cost forbids another yet"
+    time.sleep(0.5)
+    assert w.due(11)
+    assert not w.due(10)
