@@ -111,6 +111,29 @@ def residual_chi2(poses: dict[int, np.ndarray], points: np.ndarray, pb: BAProble
     return chi2, z > 1e-3
 
 
+_NOISE_MODELS: dict[tuple[int, int], object] = {}
+"""Robust noise models by quantised (log keypoint sigma, log disparity sigma), kept across solves:
+building them was a fifth of a KITTI 07 BA's CPU, and consecutive windows share most sigmas."""
+
+
+def _noise_model(q_s: int, q_d: int):
+    """The Huber-robust model of sigma exp(q_s / 1000) px (and disparity sigma exp(q_d / 1000) px;
+    q_d = -10**9: a monocular observation)."""
+    model = _NOISE_MODELS.get((q_s, q_d))
+    if model is None:
+        if len(_NOISE_MODELS) >= 100_000:
+            _NOISE_MODELS.clear()
+        s = float(np.exp(q_s / 1000))
+        if q_d == -10**9:
+            base = gtsam.noiseModel.Isotropic.Sigma(2, s)
+        else:
+            sd = float(np.exp(q_d / 1000))
+            base = gtsam.noiseModel.Gaussian.Covariance(np.array([[s * s, s * s, 0], [s * s, s * s + sd * sd, 0], [0, 0, s * s]]))
+        delta = np.sqrt(CHI2_MONO if q_d == -10**9 else CHI2_STEREO)
+        model = _NOISE_MODELS[(q_s, q_d)] = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(delta), base)
+    return model
+
+
 def bundle_adjust(pb: BAProblem, K: np.ndarray, baseline_m: float, cfg: BundleAdjustmentConfig) -> BAResult:
     """Solve ``pb`` (module docstring). K: (3, 3) float64; baseline_m: of the stereo factors (real or virtual)."""
     t0 = time.perf_counter()
@@ -133,23 +156,10 @@ def bundle_adjust(pb: BAProblem, K: np.ndarray, baseline_m: float, cfg: BundleAd
     keys, key_of = np.unique(np.stack([q_s, q_d], 1), axis=0, return_inverse=True)
     key_of = key_of.reshape(-1)
 
-    def noise_models() -> list:
-        out = []
-        for q_s_, q_d_ in keys.tolist():
-            s = float(np.exp(q_s_ / 1000))
-            if q_d_ == -10**9:
-                base = gtsam.noiseModel.Isotropic.Sigma(2, s)
-            else:
-                sd = float(np.exp(q_d_ / 1000))
-                base = gtsam.noiseModel.Gaussian.Covariance(np.array([[s * s, s * s, 0], [s * s, s * s + sd * sd, 0], [0, 0, s * s]]))
-            delta = np.sqrt(CHI2_MONO if q_d_ == -10**9 else CHI2_STEREO)
-            out.append(gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(delta), base))
-        return out
-
     # The factors are built once; the second solve reuses those of the inliers. Inside the Huber
     # threshold the kernel is quadratic, so with the outliers gone it is the plain least squares
     # that ORB-SLAM's second pass solves.
-    models = noise_models()
+    models = [_noise_model(q_s_, q_d_) for q_s_, q_d_ in keys.tolist()]
     fixed_noise = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
     ok_obs = np.ones(len(pb.obs_kf), bool)
     iterations = 0

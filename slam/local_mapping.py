@@ -392,7 +392,9 @@ class LocalMapper:
         # Fixed keyframes: outside the window, observing the window's points (so among the window's
         # covisible keyframes); most shared first.
         cand = {o for j in window for o in self.covis.neighbors(j)} - wset
-        counts = {o: int(np.isin(self.keyframes[o].point_ids, pts).sum()) for o in cand if not self.keyframes[o].culled}
+        in_window = np.zeros(len(mp) + 1, bool)  # the last entry stands for "no point" (-1)
+        in_window[pts] = True
+        counts = {o: int(in_window[self.keyframes[o].point_ids].sum()) for o in cand if not self.keyframes[o].culled}
         fixed = [o for o in sorted(counts, key=lambda o: -counts[o]) if counts[o] > 0][: cfg.ba.max_fixed_keyframes]
         if 0 in wset or not fixed:
             # The gauge: the map's first keyframe, else the window's oldest, never moves.
@@ -411,7 +413,7 @@ class LocalMapper:
         parts = []
         for o in members:
             f, ids = self.keyframes[o].features, self.keyframes[o].point_ids
-            k = np.nonzero(np.isin(ids, pts))[0]
+            k = np.nonzero(in_window[ids])[0]
             parts.append((np.full(len(k), o), np.searchsorted(pts, ids[k]), k, f.uv[k], f.octave[k], f.depth_m[k]))
         kf_obs, pt_obs, kp_obs = (np.concatenate([p[i] for p in parts]).astype(np.int64) for i in range(3))
         uv = np.concatenate([p[3] for p in parts]).reshape(-1, 2)
