@@ -8,6 +8,8 @@ from the points' observations whenever a keyframe gains or loses observations.
 
 from __future__ import annotations
 
+from itertools import chain
+
 import numpy as np
 
 from slam.map import Keyframe, MapPoints
@@ -32,9 +34,13 @@ class CovisibilityGraph:
         """Recompute ``kf``'s edges from the observations of the points it observes."""
         ids = kf.point_ids[kf.point_ids >= 0]
         ids = ids[points.alive[ids]]
-        others = [o for p in ids.tolist() for o in points.obs[p] if o != kf.id]
-        counts = np.bincount(np.asarray(others, np.int64)) if others else np.zeros(0, np.int64)
-        new = {int(j): int(c) for j, c in enumerate(counts) if c > 0}
+        obs = points.obs
+        others = np.fromiter(chain.from_iterable(obs[p] for p in ids.tolist()), np.int64)  # keyframe ids
+        counts = np.bincount(others)
+        if kf.id < len(counts):
+            counts[kf.id] = 0
+        nz = np.nonzero(counts)[0]
+        new = dict(zip(nz.tolist(), counts[nz].tolist()))
         for j in self._w.get(kf.id, {}):
             if j not in new and j in self._w:
                 self._w[j].pop(kf.id, None)
