@@ -65,6 +65,9 @@ class Backend:
         self.n_merges = 0
         # S_world_kf as the frontend holds each keyframe: its pose and the scale applied to its points.
         self._held: dict[int, np.ndarray] = {}
+        self._unseen: dict[int, np.ndarray] = {}
+        """Concurrent mode: S_world_kf of keyframes a correction moved before their listener reached
+        the back end (``_apply_correction``); ``on_keyframe`` takes them over."""
         self._tracked: dict[int, np.ndarray] = {}
         self._frames: list[tuple[int, int, np.ndarray]] = []
         self._last_kf: int | None = None
@@ -83,6 +86,7 @@ class Backend:
         """
         T = kf.T_world_cam
         self._tracked[kf.id] = T.copy()
+        S = self._unseen.pop(kf.id, T)  # as the frontend holds it (scaled by a correction that came first)
         if self._last_kf is None:
             self.graph.add_keyframe(kf.id, T)
         else:
@@ -95,8 +99,8 @@ class Backend:
                 # The first keyframe of a new map (after tracking loss): its own component, no odometry across the gap.
                 self.graph.add_keyframe(kf.id, T, anchor=True)
             else:
-                self.graph.add_keyframe(kf.id, T, T_prev_kf=inv_sim(self._held[prev]) @ T, prev_id=prev)
-        self._held[kf.id] = T.copy()
+                self.graph.add_keyframe(kf.id, T, T_prev_kf=inv_sim(self._held[prev]) @ S, prev_id=prev)
+        self._held[kf.id] = S.copy()
         self._last_kf = kf.id
         depth = None
         if self.cfg.loop_closing.icp_refine and depth_m is not None:
@@ -169,7 +173,7 @@ class Backend:
             self._frames.append((result.index, result.keyframe_id, np.eye(4)))
             return
         k = kfs[-1].id
-        held = self._held.get(k, kfs[-1].T_world_cam)
+        held = self._held.get(k, self._unseen.get(k, kfs[-1].T_world_cam))
         self._frames.append((result.index, k, inv_sim(held) @ result.T_world_cam))
 
     # ------------------------------------------------------------- results
@@ -179,7 +183,8 @@ class Backend:
         kfs = self.frontend.keyframes
         # A keyframe the back end has not seen yet (concurrent mode: its listener is still queued)
         # is where the frontend holds it.
-        poses = np.array([rigid(self._held.get(k, kfs[k].T_world_cam) @ rel) for _, k, rel in self._frames]).reshape(-1, 4, 4)
+        poses = np.array([rigid(self._held.get(k, self._unseen.get(k, kfs[k].T_world_cam)) @ rel)
+                          for _, k, rel in self._frames]).reshape(-1, 4, 4)
         return idx, poses
 
     def keyframe_poses(self, tracked: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -240,6 +245,26 @@ class Backend:
         self._held.update(moved)
         return ids
 
+    def _correct_unseen(self, S: dict[int, np.ndarray], poses: dict, scales: dict) -> None:
+        """Concurrent mode: keyframes the tracker made after the newest one the back end has (their
+        listener is still queued) move with it, by its correction D = S_new S_old^-1, so the map
+        and the tracker stay in one frame (ORB-SLAM's loop closing corrects the current keyframe's
+        neighbourhood and the tracker with it). Without this, the tracker and its newest points stay
+        where they were while the rest of the map moves (the demo's loop, concurrent, was found
+        with one keyframe still queued for the back end)."""
+        last = self._last_kf
+        if last is None or last not in S:
+            return
+        kfs = self.frontend.keyframes
+        D = S[last] @ inv_sim(self._held[last])
+        for kf in kfs[last + 1:]:
+            if kf.id in self._held or kf.map_id != kfs[last].map_id:
+                continue
+            S_old = self._unseen.get(kf.id, kf.T_world_cam)
+            S_new = self._unseen[kf.id] = D @ S_old
+            poses[kf.id] = rigid(S_new)
+            scales[kf.id] = float(np.cbrt(np.linalg.det(S_new[:3, :3]) / np.linalg.det(S_old[:3, :3])))
+
     def _apply_correction(self) -> None:
         S = self.graph.similarities()
         poses, scales = {}, {}
@@ -250,6 +275,7 @@ class Backend:
             s_old = float(np.cbrt(np.linalg.det(self._held[k][:3, :3])))
             poses[k] = rigid(S_k)
             scales[k] = s_new / s_old
+        self._correct_unseen(S, poses, scales)
         self.frontend.apply_correction(poses, scales if self.mode == "sim3" else None)
         self._held = {k: S[k].copy() for k in self._held}
         self.n_corrections += 1

@@ -671,11 +671,21 @@ class Frontend:
         T_before = kf.T_world_cam.copy()
         moved = self.mapper.process(kf, rgb, ba_iterations)
         if moved:
-            if kf_id in moved and kf_id == self.keyframes[-1].id and self._T_last is not None:
-                if np.array_equal(self._T_last, T_before):
-                    self._T_last = moved[kf_id].copy()  # the keyframe is the last tracked frame (sync mode)
-                else:
-                    self._T_last = moved[kf_id] @ inv_se3(T_before) @ self._T_last
+            if kf_id in moved:
+                # Keyframes the tracker made after this one (concurrent mode: they wait for mapping)
+                # were tracked against the map BA just moved: they, their points and the tracker
+                # move with this keyframe, so the newest part of the map stays consistent with the rest.
+                D = moved[kf_id] @ inv_se3(T_before)
+                newer = {k.id: D for k in self.keyframes[kf_id + 1:] if k.id not in moved and k.map_id == kf.map_id}
+                if newer:
+                    self._move_keyframes(newer)
+                    moved.update({k: self.keyframes[k].T_world_cam.copy() for k in newer})
+                last = self.keyframes[-1].id
+                if (last == kf_id or last in newer) and self._T_last is not None:
+                    if last == kf_id and np.array_equal(self._T_last, T_before):
+                        self._T_last = moved[kf_id].copy()  # the keyframe is the last tracked frame (sync mode)
+                    else:
+                        self._T_last = D @ self._T_last
             for fn in self.pose_listeners:
                 fn(moved)
 
@@ -709,8 +719,26 @@ class Frontend:
             if s != 1.0:
                 kf.features.depth_m *= np.float32(s)
                 kf.features.xyz_cam *= s
-        # Every point moves with its reference keyframe: one gather over the map, not a scan of
-        # the map per corrected keyframe (that was O(keyframes x points) per loop closure).
+        self._move_points(deltas)
+        last = self.keyframes[-1].id
+        if last in deltas and self._T_last is not None:
+            s = scales.get(last, 1.0)
+            T = deltas[last] @ self._T_last
+            T[:3, :3] /= s
+            self._T_last = T
+            self._velocity[:3, 3] *= s
+            self.depth_scale *= s
+
+
+    def _move_keyframes(self, deltas: dict[int, np.ndarray]) -> None:
+        """Move keyframes by rigid deltas (keyframe id -> D, T_world_kf becomes D T_world_kf), their points with them."""
+        for kf_id, D in deltas.items():
+            self.keyframes[kf_id].T_world_cam = D @ self.keyframes[kf_id].T_world_cam
+        self._move_points(deltas)
+
+    def _move_points(self, deltas: dict[int, np.ndarray]) -> None:
+        """Every map point whose reference keyframe has a delta (keyframe id -> (4, 4) D) moves by it:
+        one gather over the map, not a scan of the map per keyframe (O(keyframes x points) per loop)."""
         mp = self.map
         n = len(mp)
         D_all = np.zeros((len(self.keyframes), 4, 4))
@@ -722,14 +750,6 @@ class Frontend:
         if len(sel):
             D = D_all[ref[sel]]
             mp.xyz[sel] = np.einsum("nij,nj->ni", D[:, :3, :3], mp.xyz[sel]) + D[:, :3, 3]
-        last = self.keyframes[-1].id
-        if last in deltas and self._T_last is not None:
-            s = scales.get(last, 1.0)
-            T = deltas[last] @ self._T_last
-            T[:3, :3] /= s
-            self._T_last = T
-            self._velocity[:3, 3] *= s
-            self.depth_scale *= s
 
 
 def _ms(t0: float) -> float:
