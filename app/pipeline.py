@@ -217,7 +217,6 @@ class Pipeline:
         self.map_stats: dict = {"save_ms": [], "bytes": None}
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(cfg.torch_threads)
-        threadpoolctl.threadpool_limits(cfg.blas_threads, user_api="blas")
         self.viewer = viewer or NullViewer()
         self.trajectory: list[tuple[int, float, np.ndarray]] = []
         """Per frame: (index, timestamp_s, T_world_cam as tracked); corrected poses come from the back end."""
@@ -301,8 +300,21 @@ class Pipeline:
 
         A finished, failed or interrupted run returns its summary (``status`` says which); an
         exception is re-raised after the crash record is written (status "crashed", a note on the
-        exception names the results folder).
+        exception names the results folder). BLAS and OpenCV keep to ``blas_threads`` and
+        ``opencv_threads`` meanwhile (restored afterwards).
         """
+        import cv2
+
+        cv_threads = cv2.getNumThreads()
+        n_cv = self.cfg.opencv_threads or (1 if self.system.concurrent else cv_threads)
+        with threadpoolctl.threadpool_limits(self.cfg.blas_threads, user_api="blas"):
+            cv2.setNumThreads(n_cv)
+            try:
+                return self._run(progress)
+            finally:
+                cv2.setNumThreads(cv_threads)
+
+    def _run(self, progress: bool) -> RunSummary:
         cfg, ds = self.cfg, self.dataset
         run_dir = make_run_dir(cfg.output.out_dir, ds.loader_name, ds.sequence or None)
         writer = ResultsWriter(run_dir)
