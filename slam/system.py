@@ -51,9 +51,10 @@ class SlamConfig(BaseModel):
     """Concurrent mode: keyframes queued for each worker before its feeder waits (back-pressure)."""
     max_unmapped_keyframes: int | None = Field(None, ge=0)
     """Concurrent mode: keyframes that may still wait for local mapping when the next frame is
-    tracked. None: 0 for learned depth and monocular (tracking on unrefined points of a learned
-    depth map drifts: KITTI 07 ATE Sim(3) 0.39 m went to 0.8-2.0 m with 2), else ``queue_keyframes``
-    (metric depth makes good points at once)."""
+    tracked. None: 0 for learned depth and monocular, else ``queue_keyframes`` (metric depth makes
+    good points at once). KITTI 07 with the shipped net, starts 0-4: 1 gives 7.9-9.0 fps against
+    5.8-6.3, and ATE Sim(3) 0.266-0.43 m (median 0.298, seven runs) against 0.245-0.402 (median
+    0.290) with 0, whose runs equal ``--sync``'s."""
 
 
 class SlamSystem:
