@@ -109,13 +109,15 @@ class Backend:
             self.close_loop(cand)
 
     def on_poses_refined(self, T_world_kf: dict[int, np.ndarray]) -> None:
-        """Local mapping moved keyframes (BA): hold their new poses, keeping each one's Sim(3) scale."""
+        """Local mapping moved keyframes (BA): hold their new poses, keeping each one's Sim(3) scale
+        (also of keyframes a correction moved before they reached the back end)."""
         for k, T in T_world_kf.items():
-            if k in self._held:
-                s = float(np.cbrt(np.linalg.det(self._held[k][:3, :3])))
-                S = T.copy()
-                S[:3, :3] *= s
-                self._held[k] = S
+            for held in (self._held, self._unseen):
+                if k in held:
+                    s = float(np.cbrt(np.linalg.det(held[k][:3, :3])))
+                    S = T.copy()
+                    S[:3, :3] *= s
+                    held[k] = S
 
     def close_loop(self, cand: LoopCandidate) -> bool:
         """Add a verified loop to the graph, re-solve, and correct the frontend if the graph keeps it.

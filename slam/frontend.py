@@ -729,7 +729,6 @@ class Frontend:
             self._velocity[:3, 3] *= s
             self.depth_scale *= s
 
-
     def _move_keyframes(self, deltas: dict[int, np.ndarray]) -> None:
         """Move keyframes by rigid deltas (keyframe id -> D, T_world_kf becomes D T_world_kf), their points with them."""
         for kf_id, D in deltas.items():
