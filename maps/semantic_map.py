@@ -38,6 +38,7 @@ from slam.detection import Detections, Detector, detect_frame
 from slam.files import atomic_savez, atomic_write_text
 from slam.frontend import Keyframe, MapPoints
 from slam.geometry import inv_se3, transform
+from slam.map import grow_views
 from slam.labels import BACKGROUND, canonical_name, resolve_classes
 from slam.types import Camera, Frame
 
@@ -235,20 +236,9 @@ class SemanticMap:
         """Cover points up to ``n``: the per-point arrays are views of buffers that grow by doubling,
         so a keyframe costs its own points, not a copy of the whole map (that copy made this
         listener's time under the map lock grow from 6.5 to 36.5 ms per keyframe over 300 keyframes)."""
-        m = len(self._evidence)
-        if n <= m:
+        if n <= len(self._evidence):
             return
-        names = ("_evidence", "n_seen", "n_in_box", "n_gated")
-        buf = getattr(self, "_buf", None)
-        if buf is None or n > len(buf["n_seen"]) or any(getattr(self, f).base is not buf[f] for f in names if m):
-            cap = max(1024, 2 * n)
-            buf = {f: np.zeros((cap,) + getattr(self, f).shape[1:], getattr(self, f).dtype) for f in names}
-            for f in names:
-                buf[f][:m] = getattr(self, f)
-            self._buf = buf
-        for f in names:
-            buf[f][m:n] = 0
-            setattr(self, f, buf[f][:n])
+        grow_views(self, ("_evidence", "n_seen", "n_in_box", "n_gated"), n)
 
     def class_probabilities(self, point_ids: np.ndarray | None = None) -> np.ndarray:
         """(N, C + 1) float32 fused class probabilities (column 0 = background) of ``point_ids`` (all when None)."""

@@ -175,18 +175,16 @@ class Backend:
             self._frames.append((result.index, result.keyframe_id, np.eye(4)))
             return
         k = kfs[-1].id
-        held = self._held.get(k, self._unseen.get(k, kfs[-1].T_world_cam))
+        held = self._held_pose(k)
         self._frames.append((result.index, k, inv_sim(held) @ result.T_world_cam))
 
     # ------------------------------------------------------------- results
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Every frame given to ``add_frame`` with the corrections so far: (indices (N,) int64, T_world_cam (N, 4, 4) float64)."""
         idx = np.array([f[0] for f in self._frames], np.int64)
-        kfs = self.frontend.keyframes
         # A keyframe the back end has not seen yet (concurrent mode: its listener is still queued)
         # is where the frontend holds it.
-        poses = np.array([rigid(self._held.get(k, self._unseen.get(k, kfs[k].T_world_cam)) @ rel)
-                          for _, k, rel in self._frames]).reshape(-1, 4, 4)
+        poses = np.array([rigid(self._held_pose(k) @ rel) for _, k, rel in self._frames]).reshape(-1, 4, 4)
         return idx, poses
 
     def keyframe_poses(self, tracked: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -246,6 +244,10 @@ class Backend:
                                        {k: s for k in ids} if self.mode == "sim3" else None)
         self._held.update(moved)
         return ids
+
+    def _held_pose(self, k: int) -> np.ndarray:
+        """S_world_kf of keyframe ``k`` as the frontend holds it, also before its listener reached the back end."""
+        return self._held.get(k, self._unseen.get(k, self.frontend.keyframes[k].T_world_cam))
 
     def _correct_unseen(self, S: dict[int, np.ndarray], poses: dict, scales: dict) -> None:
         """Concurrent mode: keyframes the tracker made after the newest one the back end has (their

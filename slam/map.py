@@ -83,17 +83,9 @@ class MapPoints:
         ids = np.arange(n, n + k, dtype=np.int64)
         new = {"xyz": xyz, "desc": desc, "normal": 0.0, "weight": weight, "ref_kf": kf_id, "last_kf": kf_id,
                "n_visible": 1, "n_found": 1, "alive": True, "color": color}
-        buf = getattr(self, "_buf", None)
-        if buf is None or n + k > len(buf["xyz"]) or any(getattr(self, f).base is not buf[f] for f in _FIELDS if n):
-            cap = max(1024, 2 * (n + k))
-            old = {f: getattr(self, f) for f in _FIELDS}
-            buf = {f: np.empty((cap,) + a.shape[1:], a.dtype) for f, a in old.items()}
-            for f, a in old.items():
-                buf[f][:n] = a
-            self._buf = buf
+        buf = grow_views(self, _FIELDS, n + k)
         for f in _FIELDS:
             buf[f][n:n + k] = new[f]
-            setattr(self, f, buf[f][:n + k])
         self.obs.extend({} for _ in range(k))
         return ids
 
@@ -176,3 +168,24 @@ class MapPoints:
         rays /= np.maximum(np.linalg.norm(rays, axis=2, keepdims=True), 1e-12)
         n = (rays * valid[:, :, None]).sum(1)
         self.normal[ids] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def grow_views(owner, names: tuple[str, ...], n: int) -> dict[str, np.ndarray]:
+    """Lengthen ``owner``'s arrays ``names`` (all of one length) to ``n`` rows, the new rows zero.
+
+    The arrays are views of buffers (``owner._buf``) that grow by doubling, so growing by k rows
+    costs k rows, not a copy of every array (a map grows by ~1000 points a keyframe to ~10^5).
+    Returns the buffers.
+    """
+    m = len(getattr(owner, names[0]))
+    buf = getattr(owner, "_buf", None)
+    if buf is None or n > len(buf[names[0]]) or any(getattr(owner, f).base is not buf[f] for f in names if m):
+        cap = max(1024, 2 * n)
+        buf = {f: np.zeros((cap,) + getattr(owner, f).shape[1:], getattr(owner, f).dtype) for f in names}
+        for f in names:
+            buf[f][:m] = getattr(owner, f)
+        owner._buf = buf
+    for f in names:
+        buf[f][m:n] = 0
+        setattr(owner, f, buf[f][:n])
+    return buf
