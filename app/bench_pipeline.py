@@ -23,7 +23,7 @@ from rich.console import Console
 from rich.table import Table
 
 from app.config import load_config
-from slam.paths import shared_dir
+from slam.paths import shared_dataset
 
 log = logging.getLogger(__name__)
 
@@ -31,23 +31,18 @@ CASES = ("kitti06", "kitti07", "demo", "long")
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def shared_data(name: str) -> Path | None:
-    path = shared_dir() / "data" / name
-    return path if path.is_dir() else None
-
-
 def case_config(case: str, out_dir: str, concurrent: bool, n_frames: int | None = None):
     """The ``RunConfig`` of a case (None: its data is not on this machine)."""
     over: dict = {"output": {"out_dir": out_dir, "plots": False}, "slam": {"concurrent": concurrent}}
     preset = None
     if case == "kitti06":
-        path = shared_data("kitti_odometry_06_f0000-0050_stereo")
+        path = shared_dataset("kitti_odometry_06_f0000-0050_stereo")
         if path is None:
             return None
         over["dataset"] = {"loader": "kitti", "path": str(path), "sequence": "06"}
         preset = ROOT / "configs" / "kitti_stereo.yaml"
     elif case == "kitti07":
-        path = shared_data("kitti_odometry_07_f0000-0159")
+        path = shared_dataset("kitti_odometry_07_f0000-0159")
         if path is None:
             return None
         over["dataset"] = {"loader": "kitti", "path": str(path), "sequence": "07"}

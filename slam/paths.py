@@ -36,3 +36,9 @@ def shared_dir() -> Path:
         if (parent / "shared").is_dir():
             return parent / "shared"
     return repo.parent / "shared"
+
+
+def shared_dataset(name: str) -> Path | None:
+    """The shared data set ``name`` (``<shared>/data/<name>``), or None when it is not on this machine."""
+    path = shared_dir() / "data" / name
+    return path if path.is_dir() else None
