@@ -10,13 +10,14 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from app.config import load_config
 from slam.baseline import FrameToFrameOdometry
 from slam.datasets import build_dataset
 from slam.depth import DepthConfig, SensorDepth, build_depth_source
 from slam.features import extract_features
 from slam.frontend import Frontend, FrontendConfig
 from slam.geometry import inv_se3
-from slam.metrics import evaluate, rpe_percent_over_distance
+from slam.metrics import evaluate, path_length, rpe_percent_over_distance
 
 TRACKING_PARTS = ("features", "matching", "pnp", "refine")
 
@@ -83,7 +84,9 @@ def bench_frontend(path: Path, sequence: str, ba: bool = True) -> dict:
     ds = build_dataset("kitti", path, sequence)
     if not ds.has_stereo or ds.gt_poses is None:
         raise SystemExit(f"{path}: needs stereo pairs and GT poses")
-    source = build_depth_source(DepthConfig(source="stereo"), ds.camera)
+    # The KITTI stereo preset's depth (SGBM on the half-size pair) for both methods, as a run uses it.
+    depth_cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "kitti_stereo.yaml").slam.depth
+    source = build_depth_source(depth_cfg, ds.camera)
     cfg = FrontendConfig.model_validate({"mapping": {"ba": {"enabled": ba}}})
     fe = Frontend(cfg, ds.camera, depth_kind="stereo")
     base = FrameToFrameOdometry(ds.camera)
@@ -101,17 +104,19 @@ def bench_frontend(path: Path, sequence: str, ba: bool = True) -> dict:
     t, gt = ds.timestamps_s, ds.gt_poses
     out = {}
     label = "semslam frontend"
-    tab = Table(title=f"frontend ({'with' if ba else 'without'} local BA) vs frame-to-frame PnP, {ds.description}, stereo depth (SGBM)")
-    for c in ("method", "frames tracked", "ATE SE(3) m", "ATE Sim(3) m", "scale", "rel. trans. err / 10 m %", "end-point err m"):
+    tab = Table(title=f"frontend ({'with' if ba else 'without'} local BA) vs frame-to-frame PnP, {ds.description}, stereo depth (configs/kitti_stereo.yaml: SGBM on the half-size pair)")
+    for c in ("method", "frames tracked", "ATE SE(3) m", "ATE Sim(3) m", "scale", "path length / GT's", "rel. trans. err / 10 m %",
+              "end-point err m"):
         tab.add_column(c)
     for name, P in ((label, est), ("frame-to-frame PnP", np.array(bl))):
         m = evaluate(t, P, t, gt)
         r10 = rpe_percent_over_distance(P, gt, delta_m=10.0)
         end = float(np.linalg.norm(P[-1, :3, 3] - gt[-1, :3, 3]))
+        length = path_length(P) / path_length(gt)
         tracked = sum(s in ("OK", "INIT", "RELOCALIZED") for s in states) if name.startswith("semslam") else len(P)
         out[name] = {"ate_se3": m["ate_se3"]["rmse"], "ate_sim3": m["ate_sim3"]["rmse"], "scale": m["ate_sim3"]["scale"],
-                     "rel_trans_10m_percent": r10["rmse"] if r10 else None, "end_err_m": end, "tracked": tracked}
-        tab.add_row(name, f"{tracked}/{len(P)}", f"{m['ate_se3']['rmse']:.4f}", f"{m['ate_sim3']['rmse']:.4f}", f"{m['ate_sim3']['scale']:.4f}",
+                     "path_length_ratio": length, "rel_trans_10m_percent": r10["rmse"] if r10 else None, "end_err_m": end, "tracked": tracked}
+        tab.add_row(name, f"{tracked}/{len(P)}", f"{m['ate_se3']['rmse']:.4f}", f"{m['ate_sim3']['rmse']:.4f}", f"{m['ate_sim3']['scale']:.4f}", f"{length:.4f}",
                     f"{r10['rmse']:.3f}" if r10 else "-", f"{end:.3f}")
     Console().print(tab)
     mapper = fe.mapper
