@@ -34,7 +34,6 @@ from slam.geometry import T_to_rvec_tvec, inv_se3, project, rotation_angle_deg, 
 from slam.local_mapping import DepthKind, LocalMapper, LocalMappingConfig
 from slam.map import Keyframe, MapPoints
 from slam.pose_optimizer import refine_pose
-from slam.registration import match_descriptors, pnp_ransac
 from slam.types import Camera
 
 __all__ = ["Frontend", "FrontendConfig", "FrameResult", "Keyframe", "MapPoints"]
@@ -428,15 +427,24 @@ class Frontend:
         ids = self._local_point_ids()
         if len(ids) < cfg.min_inliers or len(feats) < cfg.min_inliers:
             return None
-        kp, j = match_descriptors(feats.desc, self.map.desc[ids], 0.8, cfg.max_hamming, "bf")
+        bf = cv2.BFMatcher(cv2.NORM_HAMMING)
+        knn = bf.knnMatch(feats.desc, self.map.desc[ids], k=2)
+        kp, pt = [], []
+        for m in knn:
+            if len(m) == 2 and m[0].distance <= cfg.max_hamming and m[0].distance < 0.8 * m[1].distance:
+                kp.append(m[0].queryIdx)
+                pt.append(ids[m[0].trainIdx])
         if len(kp) < cfg.min_inliers:
             return None
-        pt = ids[j]
-        res = pnp_ransac(self.map.xyz[pt], feats.uv[kp], self.K, cfg.pnp_reproj_px, 300)
-        if res is None or res[1].sum() < cfg.min_inliers:
+        kp, pt = np.array(kp), np.array(pt)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            self.map.xyz[pt], feats.uv[kp], self.K, None, iterationsCount=300,
+            reprojectionError=cfg.pnp_reproj_px, confidence=0.999, flags=cv2.SOLVEPNP_EPNP,
+        )
+        if not ok or inl is None or len(inl) < cfg.min_inliers:
             return None
-        inl = np.nonzero(res[1])[0]
-        T_cw, keep = self._refine_robust(res[0], pt[inl], feats, kp[inl])
+        inl = inl.reshape(-1)
+        T_cw, keep = self._refine_robust(rvec_tvec_to_T(rvec, tvec), pt[inl], feats, kp[inl])
         if keep.sum() < need:
             return None
         return inv_se3(T_cw), _Matches(kp[inl][keep], pt[inl][keep]), len(kp)
