@@ -10,11 +10,13 @@ dataset:
 slam:
   depth:
     source: auto  # --depth-weights W: that net; else the shipped net (below); a stereo sequence: its pair; --depth mono: none
-    auto_shipped_net: true  # KITTI 07, five start frames: ATE Sim(3) median 0.29 m (scale 0.83) against mono's 0.42 m
+    auto_shipped_net: true  # KITTI 07, five start frames: ATE Sim(3) median 0.239 m (scale 0.92-0.97) against mono's 0.341 m
     max_depth_m: 40.0
   frontend:
     kf_min_translation_m: 1.5  # the car moves ~1 m a frame: 0.5 m made 128 keyframes of 160 frames (net: ATE Sim(3) 0.392 m); 1.5 m gives 74 (0.339 m on torch, 0.245 m on onnxruntime)
     mapping:
+      ba:
+        window_keyframes: 25  # the scale rides on the window's overlap: five starts, ATE Sim(3) median 0.290 -> 0.239 m, scale 0.81-0.87 -> 0.92-0.97 (net); mono 0.418 -> 0.341 m
       net_depth_max_m: 40.0  # network depth counts out to 40 m, not the 3.2 m of RGB-D's virtual baseline
 loops:
   graph_mode: sim3

@@ -31,6 +31,8 @@ from gtsam.symbol_shorthand import L, X
 from pydantic import BaseModel, ConfigDict, Field
 
 CHI2_MONO, CHI2_STEREO = 5.991, 7.815
+WIDE_WINDOW_KEYFRAMES = 25
+"""The default BA window of monocular mode (``BundleAdjustmentConfig.window_keyframes``)."""
 
 
 class BundleAdjustmentConfig(BaseModel):
@@ -40,8 +42,18 @@ class BundleAdjustmentConfig(BaseModel):
 
     enabled: bool = True
     """Run local BA on every new keyframe (off: points are only fused, poses only tracked)."""
-    window_keyframes: int = Field(5, ge=1)
-    """Keyframes optimised together: the new one and its strongest covisible keyframes."""
+    window_keyframes: int | None = Field(None, ge=1)
+    """Keyframes optimised together: the new one and its strongest covisible keyframes. None: 5 where
+    keypoints have depth, and ``WIDE_WINDOW_KEYFRAMES`` in monocular mode, where only the overlap of
+    the window's keyframes carries the scale (ORB-SLAM's window is every covisible keyframe). On KITTI
+    07 frames 0-159 (``--depth mono``, starts 0-4, ``--sync``) ATE Sim(3) was 0.400 0.406 0.502 1.367
+    0.418 m with 5, 0.376 0.346 0.374 1.207 0.366 with 15 and 0.341 0.332 0.364 1.199 0.334 with 25.
+    With the shipped network there: 0.245 0.246 0.290 0.402 0.316 m at scale 0.81-0.87 with 5,
+    0.198 0.311 0.332 0.295 0.218 (0.91-0.96) with 15, 0.226 0.185 0.328 0.279 0.239 (0.92-0.97) with
+    25, so ``configs/kitti_mono.yaml`` sets 25; on the synthetic loop with learned-like drifting depth
+    (``semslam bench mapping``) 10 or more lose a third of BA's gain (ATE Sim(3) 0.024 -> 0.035 m), so
+    learned depth keeps 5 elsewhere. KITTI 06 stereo: 5, 10 and 15 give ATE SE(3) 0.0785, 0.0847 and
+    0.0783 m."""
     min_covisibility: int = Field(15, ge=1)
     """Covisibility weight (shared points) for a keyframe to enter the window."""
     max_fixed_keyframes: int = Field(5, ge=0)

@@ -31,7 +31,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
-from slam.bundle_adjustment import CHI2_MONO, BAProblem, BundleAdjustmentConfig, bundle_adjust
+from slam.bundle_adjustment import CHI2_MONO, WIDE_WINDOW_KEYFRAMES, BAProblem, BundleAdjustmentConfig, bundle_adjust
 from slam.covisibility import CovisibilityGraph
 from slam.features import hamming, select_matches
 from slam.geometry import inv_se3, project, transform
@@ -114,6 +114,8 @@ class LocalMapper:
         self.depth_max_m = (cfg.net_depth_max_m if depth_kind == "net" and cfg.net_depth_max_m
                             else cfg.ba.depth_max_baselines * self.baseline_m)
         """Keypoint depth counts as a measurement closer than this (ORB-SLAM2's close points)."""
+        self.ba_window = cfg.ba.window_keyframes or (WIDE_WINDOW_KEYFRAMES if depth_kind == "none" else 5)
+        """Keyframes of the BA window (``BundleAdjustmentConfig.window_keyframes``; None picks by depth kind)."""
         self.covis = CovisibilityGraph()
         self._recent: list[tuple[int, int]] = []
         self.last_stats: dict = {}
@@ -381,7 +383,7 @@ class LocalMapper:
     # ------------------------------------------------------------- bundle adjustment
     def _local_ba(self, kf: Keyframe, st: dict, iterations: int | None = None) -> dict[int, np.ndarray]:
         cfg, mp = self.cfg, self.map
-        window = [j for j in self.covis.local_window(kf.id, cfg.ba.window_keyframes, cfg.ba.min_covisibility)
+        window = [j for j in self.covis.local_window(kf.id, self.ba_window, cfg.ba.min_covisibility)
                   if not self.keyframes[j].culled]
         wset = set(window)
         pts = np.unique(np.concatenate([self.keyframes[j].point_ids for j in window]))
@@ -485,7 +487,7 @@ class LocalMapper:
     def _cull_keyframes(self, kf: Keyframe) -> None:
         """Check the new keyframe's strongest covisible keyframes (the BA window's) for redundancy."""
         cfg, mp = self.cfg, self.map
-        for j in self.covis.neighbors(kf.id, 1, cfg.ba.window_keyframes * 2):
+        for j in self.covis.neighbors(kf.id, 1, self.ba_window * 2):
             kfj = self.keyframes[j]
             if j == 0 or kfj.culled or j == kf.id:
                 continue

@@ -54,7 +54,8 @@ class SlamConfig(BaseModel):
     tracked. None: 0 for learned depth and monocular, else ``queue_keyframes`` (metric depth makes
     good points at once). KITTI 07 with the shipped net, starts 0-4: 1 gives 7.9-9.0 fps against
     5.8-6.3, and ATE Sim(3) 0.266-0.43 m (median 0.298, seven runs) against 0.245-0.402 (median
-    0.290) with 0, whose runs equal ``--sync``'s."""
+    0.290) with 0, whose runs equal ``--sync``'s (measured with a BA window of 5 keyframes, before
+    learned depth and mono got 25)."""
 
 
 class SlamSystem:
