@@ -90,9 +90,12 @@ class FrontendConfig(BaseModel):
     virtual_baseline_m: float = Field(0.08, ge=0)
     """Baseline of the virtual right camera that turns keypoint depth into a pose residual when the
     camera is not stereo (ORB-SLAM2 RGB-D uses the same device); 0 uses reprojection only."""
-    depth_residual_max_baselines: float = Field(10.0, ge=0)
-    """Keypoint depth enters pose refinement only closer than this many baselines (ORB-SLAM2 uses
-    35-40; 10 measured best on KITTI 06 stereo, where far SGBM depth is noisy)."""
+    depth_residual_max_baselines: float | None = Field(None, ge=0)
+    """Keypoint depth enters pose refinement only closer than this many baselines. None: 40 for a depth
+    sensor (ORB-SLAM2's RGB-D ThDepth: 40 times its 0.08 m virtual baseline, 3.2 m), 10 for stereo and
+    network depth (10 measured best on KITTI 06 stereo, where far SGBM depth is noisy). On the
+    synthetic loop with noisy sensor depth (0.004 z^2, ``semslam bench mapping``) 40 instead of 10
+    took ATE SE(3) with local BA from 8.1 to 7.2 mm (without BA 12.3 -> 14.6 mm)."""
     max_lost_frames: int = Field(5, ge=1)
     """After this many consecutive lost frames the frontend starts a new map at the predicted pose."""
     mapping: LocalMappingConfig = LocalMappingConfig()
@@ -155,7 +158,8 @@ class Frontend:
         # fx * baseline for the depth residual of pose refinement: the real stereo baseline, else a virtual one.
         b = camera.baseline_m or cfg.virtual_baseline_m
         self._bf = camera.fx * b
-        self._close_depth_m = cfg.depth_residual_max_baselines * b
+        n_b = cfg.depth_residual_max_baselines
+        self._close_depth_m = (n_b if n_b is not None else 40.0 if depth_kind == "sensor" else 10.0) * b
         if depth_kind == "net" and cfg.mapping.net_depth_max_m:
             self._close_depth_m = cfg.mapping.net_depth_max_m  # a network has no baseline to be close in
         self.map = MapPoints()

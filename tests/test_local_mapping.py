@@ -142,4 +142,9 @@ def test_network_depth_has_its_own_range():
     assert net.mapper.depth_max_m == 40.0 and net._close_depth_m == 40.0
     assert sensor.mapper.depth_max_m == pytest.approx(cfg.mapping.ba.depth_max_baselines * b)
     assert default.mapper.depth_max_m == pytest.approx(cfg.mapping.ba.depth_max_baselines * b)
-    assert default._close_depth_m == pytest.approx(cfg.depth_residual_max_baselines * b)
+    # Pose refinement's depth range: 10 baselines for a network (and stereo), 40 for a depth sensor
+    # (ORB-SLAM2's RGB-D rule), unless set.
+    assert default._close_depth_m == pytest.approx(10.0 * b)
+    assert sensor._close_depth_m == pytest.approx(40.0 * b)
+    fixed = FrontendConfig.model_validate({"depth_residual_max_baselines": 20.0})
+    assert Frontend(fixed, ds.camera, depth_kind="sensor")._close_depth_m == pytest.approx(20.0 * b)
