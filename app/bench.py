@@ -84,10 +84,12 @@ def bench_frontend(path: Path, sequence: str, ba: bool = True) -> dict:
     ds = build_dataset("kitti", path, sequence)
     if not ds.has_stereo or ds.gt_poses is None:
         raise SystemExit(f"{path}: needs stereo pairs and GT poses")
-    # The KITTI stereo preset's depth (SGBM on the half-size pair) for both methods, as a run uses it.
-    depth_cfg = load_config(Path(__file__).resolve().parents[1] / "configs" / "kitti_stereo.yaml").slam.depth
-    source = build_depth_source(depth_cfg, ds.camera)
-    cfg = FrontendConfig.model_validate({"mapping": {"ba": {"enabled": ba}}})
+    # The KITTI stereo preset's depth (SGBM on the half-size pair) for both methods, and its frontend
+    # (a keyframe every 1.5 m), as a run uses them.
+    preset = load_config(Path(__file__).resolve().parents[1] / "configs" / "kitti_stereo.yaml",
+                         {"slam": {"frontend": {"mapping": {"ba": {"enabled": ba}}}}}).slam
+    source = build_depth_source(preset.depth, ds.camera)
+    cfg = preset.frontend
     fe = Frontend(cfg, ds.camera, depth_kind="stereo")
     base = FrameToFrameOdometry(ds.camera)
     traj, bl, states, ms = _FinalTrajectory(fe), [], [], []
@@ -104,7 +106,7 @@ def bench_frontend(path: Path, sequence: str, ba: bool = True) -> dict:
     t, gt = ds.timestamps_s, ds.gt_poses
     out = {}
     label = "semslam frontend"
-    tab = Table(title=f"frontend ({'with' if ba else 'without'} local BA) vs frame-to-frame PnP, {ds.description}, stereo depth (configs/kitti_stereo.yaml: SGBM on the half-size pair)")
+    tab = Table(title=f"frontend ({'with' if ba else 'without'} local BA) vs frame-to-frame PnP, {ds.description}, stereo depth and frontend of configs/kitti_stereo.yaml")
     for c in ("method", "frames tracked", "ATE SE(3) m", "ATE Sim(3) m", "scale", "path length / GT's", "rel. trans. err / 10 m %",
               "end-point err m"):
         tab.add_column(c)
