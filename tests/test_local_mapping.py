@@ -148,3 +148,16 @@ def test_network_depth_has_its_own_range():
     assert sensor._close_depth_m == pytest.approx(40.0 * b)
     fixed = FrontendConfig.model_validate({"depth_residual_max_baselines": 20.0})
     assert Frontend(fixed, ds.camera, depth_kind="sensor")._close_depth_m == pytest.approx(20.0 * b)
+
+
+def test_ba_window_is_wide_without_depth():
+    """Unset, the BA window is 5 keyframes with any depth and WIDE_WINDOW_KEYFRAMES in monocular mode
+    (only the window's overlap carries the scale there); a set value holds for every depth kind."""
+    from slam.bundle_adjustment import WIDE_WINDOW_KEYFRAMES
+
+    ds = build_dataset("synthetic", None, n_frames=10, width=320, height=240)
+    windows = {k: Frontend(FrontendConfig(), ds.camera, depth_kind=k).mapper.ba_window for k in ("sensor", "stereo", "net", "none")}
+    assert windows == {"sensor": 5, "stereo": 5, "net": 5, "none": WIDE_WINDOW_KEYFRAMES}
+    assert WIDE_WINDOW_KEYFRAMES > 5
+    set_cfg = FrontendConfig.model_validate({"mapping": {"ba": {"window_keyframes": 12}}})
+    assert {Frontend(set_cfg, ds.camera, depth_kind=k).mapper.ba_window for k in ("sensor", "none")} == {12}
