@@ -284,7 +284,9 @@ def test_cli_fetch_list_verify_then_the_demo_has_a_semantic_map_and_a_closed_loo
     # Offline from here on: the demo uses what was fetched and the committed vocabulary.
     env["SEMSLAM_OFFLINE"] = "1"
     n = len(srv.requests)
-    r = _cli("demo", "-n", "80", "-o", tmp_path / "res", "--no-progress", env=env)
+    # --sync: whether 80 concurrent frames close their loop depends on timing (3 runs in 6 did, before
+    # and after this change), which is not what this test is about; --sync is deterministic.
+    r = _cli("demo", "-n", "80", "--sync", "-o", tmp_path / "res", "--no-progress", env=env)
     assert r.returncode == 0, r.stderr
     import json
 
