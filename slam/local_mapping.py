@@ -90,7 +90,9 @@ class LocalMappingConfig(BaseModel):
     are not independent per frame (its scale drifts), so its depth should seed points and give the
     scale on average while triangulation decides: on the synthetic loop with learned-like drifting
     depth (noise 0.01 z^2, scale 1 -> 1.3, 150 frames) the Sim(3) ATE was 0.077 / 0.066 / 0.059 /
-    0.053 / 0.024 / 0.044 m at 0.1 / 0.3 / 0.5 / 1 / 2 / 5 (0.069 m without BA)."""
+    0.053 / 0.024 / 0.044 m at 0.1 / 0.3 / 0.5 / 1 / 2 / 5 (0.069 m without BA). On KITTI 07 with the
+    shipped network 1.2 is best (ATE Sim(3) median 0.154 m against 0.239 at 2, five starts), which
+    ``configs/kitti_mono.yaml`` sets (benchmarks/NOTES.md)."""
 
 
 class LocalMapper:
