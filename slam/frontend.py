@@ -31,7 +31,7 @@ from slam.features import (FeatureConfig, Features, OrbExtractor, backproject, d
                            select_matches)
 from slam.initializer import InitializerConfig, TwoViewInitializer
 from slam.geometry import T_to_rvec_tvec, inv_se3, project, rotation_angle_deg, rvec_tvec_to_T, transform
-from slam.local_mapping import DepthKind, LocalMapper, LocalMappingConfig
+from slam.local_mapping import KIND_DEFAULTS, DepthKind, LocalMapper, LocalMappingConfig
 from slam.map import Keyframe, MapPoints
 from slam.pose_optimizer import refine_pose
 from slam.types import Camera
@@ -159,7 +159,7 @@ class Frontend:
         b = camera.baseline_m or cfg.virtual_baseline_m
         self._bf = camera.fx * b
         n_b = cfg.depth_residual_max_baselines
-        self._close_depth_m = (n_b if n_b is not None else 40.0 if depth_kind == "sensor" else 10.0) * b
+        self._close_depth_m = (n_b if n_b is not None else KIND_DEFAULTS[depth_kind][1]) * b
         if depth_kind == "net" and cfg.mapping.net_depth_max_m:
             self._close_depth_m = cfg.mapping.net_depth_max_m  # a network has no baseline to be close in
         self.map = MapPoints()

@@ -42,6 +42,12 @@ log = logging.getLogger(__name__)
 
 DepthKind = Literal["stereo", "sensor", "net", "none"]
 
+KIND_DEFAULTS: dict[str, tuple[int, float]] = {
+    "stereo": (5, 10.0), "sensor": (5, 40.0), "net": (5, 10.0), "none": (WIDE_WINDOW_KEYFRAMES, 10.0)}
+"""Per depth kind, the values of the settings left unset (None): the local-BA window in keyframes
+(``BundleAdjustmentConfig.window_keyframes``) and the depth range of pose refinement in baselines
+(``FrontendConfig.depth_residual_max_baselines``). Their docstrings give the measurements."""
+
 
 class LocalMappingConfig(BaseModel):
     """Point creation, fusion, culling and local bundle adjustment on each keyframe."""
@@ -116,7 +122,7 @@ class LocalMapper:
         self.depth_max_m = (cfg.net_depth_max_m if depth_kind == "net" and cfg.net_depth_max_m
                             else cfg.ba.depth_max_baselines * self.baseline_m)
         """Keypoint depth counts as a measurement closer than this (ORB-SLAM2's close points)."""
-        self.ba_window = cfg.ba.window_keyframes or (WIDE_WINDOW_KEYFRAMES if depth_kind == "none" else 5)
+        self.ba_window = cfg.ba.window_keyframes or KIND_DEFAULTS[depth_kind][0]
         """Keyframes of the BA window (``BundleAdjustmentConfig.window_keyframes``; None picks by depth kind)."""
         self.covis = CovisibilityGraph()
         self._recent: list[tuple[int, int]] = []
