@@ -159,7 +159,7 @@ class Frontend:
         b = camera.baseline_m or cfg.virtual_baseline_m
         self._bf = camera.fx * b
         n_b = cfg.depth_residual_max_baselines
-        self._close_depth_m = (n_b if n_b is not None else KIND_DEFAULTS[depth_kind][1]) * b
+        self._close_depth_m = (n_b if n_b is not None else KIND_DEFAULTS[depth_kind].pose_depth_baselines) * b
         if depth_kind == "net" and cfg.mapping.net_depth_max_m:
             self._close_depth_m = cfg.mapping.net_depth_max_m  # a network has no baseline to be close in
         self.map = MapPoints()

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import cv2
 import numpy as np
@@ -42,11 +42,18 @@ log = logging.getLogger(__name__)
 
 DepthKind = Literal["stereo", "sensor", "net", "none"]
 
-KIND_DEFAULTS: dict[str, tuple[int, float]] = {
-    "stereo": (5, 10.0), "sensor": (5, 40.0), "net": (5, 10.0), "none": (WIDE_WINDOW_KEYFRAMES, 10.0)}
-"""Per depth kind, the values of the settings left unset (None): the local-BA window in keyframes
-(``BundleAdjustmentConfig.window_keyframes``) and the depth range of pose refinement in baselines
-(``FrontendConfig.depth_residual_max_baselines``). Their docstrings give the measurements."""
+class KindDefaults(NamedTuple):
+    """The values of settings left unset (None), for one depth kind; their docstrings give the measurements."""
+
+    ba_window: int
+    """Local-BA window in keyframes (``BundleAdjustmentConfig.window_keyframes``)."""
+    pose_depth_baselines: float
+    """Depth range of pose refinement in baselines (``FrontendConfig.depth_residual_max_baselines``)."""
+
+
+KIND_DEFAULTS: dict[DepthKind, KindDefaults] = {
+    "stereo": KindDefaults(5, 10.0), "sensor": KindDefaults(5, 40.0), "net": KindDefaults(5, 10.0),
+    "none": KindDefaults(WIDE_WINDOW_KEYFRAMES, 10.0)}
 
 
 class LocalMappingConfig(BaseModel):
@@ -122,7 +129,7 @@ class LocalMapper:
         self.depth_max_m = (cfg.net_depth_max_m if depth_kind == "net" and cfg.net_depth_max_m
                             else cfg.ba.depth_max_baselines * self.baseline_m)
         """Keypoint depth counts as a measurement closer than this (ORB-SLAM2's close points)."""
-        self.ba_window = cfg.ba.window_keyframes or KIND_DEFAULTS[depth_kind][0]
+        self.ba_window = cfg.ba.window_keyframes or KIND_DEFAULTS[depth_kind].ba_window
         """Keyframes of the BA window (``BundleAdjustmentConfig.window_keyframes``; None picks by depth kind)."""
         self.covis = CovisibilityGraph()
         self._recent: list[tuple[int, int]] = []
