@@ -154,7 +154,10 @@ def select_matches(q: np.ndarray, t: np.ndarray, dist: np.ndarray, max_hamming: 
     Each query keeps its nearest target if it is within ``max_hamming`` and below ``ratio`` times its
     second-nearest candidate; then each target keeps its nearest query. Returns (q, t) index arrays.
     """
-    order = np.lexsort((dist, q))
+    # Stable sorts on one int64 key (Hamming distances are below 512): the order of lexsort((dist, q)),
+    # and of lexsort((db, tb)) below, at a fraction of its cost.
+    dist = np.asarray(dist, np.int64)
+    order = np.argsort(np.asarray(q, np.int64) << 9 | dist, kind="stable")
     q, t, dist = q[order], t[order], dist[order]
     first = np.ones(len(q), bool)
     first[1:] = q[1:] != q[:-1]
@@ -164,7 +167,7 @@ def select_matches(q: np.ndarray, t: np.ndarray, dist: np.ndarray, max_hamming: 
     d2 = np.where(has_second, dist[second], 256)
     good = (dist[best] <= max_hamming) & (dist[best] < ratio * d2)
     qb, tb, db = q[best][good], t[best][good], dist[best][good]
-    order = np.lexsort((db, tb))
+    order = np.argsort(np.asarray(tb, np.int64) << 9 | db, kind="stable")
     qb, tb = qb[order], tb[order]
     keep = np.ones(len(tb), bool)
     keep[1:] = tb[1:] != tb[:-1]

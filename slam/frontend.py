@@ -31,7 +31,7 @@ from slam.features import (FeatureConfig, Features, OrbExtractor, backproject, d
                            select_matches)
 from slam.initializer import InitializerConfig, TwoViewInitializer
 from slam.geometry import T_to_rvec_tvec, inv_se3, project, rotation_angle_deg, rvec_tvec_to_T, transform
-from slam.local_mapping import KIND_DEFAULTS, DepthKind, LocalMapper, LocalMappingConfig
+from slam.local_mapping import KIND_DEFAULTS, DepthKind, LocalMapper, LocalMappingConfig, depth_range_m
 from slam.map import Keyframe, MapPoints
 from slam.pose_optimizer import refine_pose
 from slam.types import Camera
@@ -159,9 +159,8 @@ class Frontend:
         b = camera.baseline_m or cfg.virtual_baseline_m
         self._bf = camera.fx * b
         n_b = cfg.depth_residual_max_baselines
-        self._close_depth_m = (n_b if n_b is not None else KIND_DEFAULTS[depth_kind].pose_depth_baselines) * b
-        if depth_kind == "net" and cfg.mapping.net_depth_max_m:
-            self._close_depth_m = cfg.mapping.net_depth_max_m  # a network has no baseline to be close in
+        n_b = n_b if n_b is not None else KIND_DEFAULTS[depth_kind].pose_depth_baselines
+        self._close_depth_m = depth_range_m(cfg.mapping, depth_kind, n_b, b)
         self.map = MapPoints()
         self.keyframes: list[Keyframe] = []
         self.mapper = LocalMapper(cfg.mapping, camera, self.map, self.keyframes, cfg.features.scale_factor,

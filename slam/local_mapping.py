@@ -108,6 +108,15 @@ class LocalMappingConfig(BaseModel):
     ``configs/kitti_mono.yaml`` sets (benchmarks/NOTES.md)."""
 
 
+def depth_range_m(cfg: LocalMappingConfig, depth_kind: DepthKind, baselines: float, baseline_m: float) -> float:
+    """How far a keypoint's depth counts as a measurement: ``baselines`` (real or virtual) baselines
+    of ``baseline_m``, except network depth with ``cfg.net_depth_max_m`` set: a network has no
+    baseline to be close in. BA's depth term and pose refinement each pass their own count."""
+    if depth_kind == "net" and cfg.net_depth_max_m:
+        return cfg.net_depth_max_m
+    return baselines * baseline_m
+
+
 class LocalMapper:
     """Keeps the map of a ``Frontend`` (its ``map`` and ``keyframes``) refined; module docstring.
 
@@ -122,12 +131,13 @@ class LocalMapper:
         self.cfg, self.camera, self.map, self.keyframes = cfg, camera, points, keyframes
         self.K = camera.K.astype(np.float64)
         self.scale_factor = scale_factor
+        self._octave_scale = scale_factor ** np.arange(32)
+        """scale_factor ** octave, by octave (a lookup instead of a power per keypoint)."""
         self.depth_kind = depth_kind
         self.depth_sigma_per_m2 = depth_sigma_per_m2
         self.baseline_m = camera.baseline_m or virtual_baseline_m
         self.bf = camera.fx * self.baseline_m
-        self.depth_max_m = (cfg.net_depth_max_m if depth_kind == "net" and cfg.net_depth_max_m
-                            else cfg.ba.depth_max_baselines * self.baseline_m)
+        self.depth_max_m = depth_range_m(cfg, depth_kind, cfg.ba.depth_max_baselines, self.baseline_m)
         """Keypoint depth counts as a measurement closer than this (ORB-SLAM2's close points)."""
         self.ba_window = cfg.ba.window_keyframes or KIND_DEFAULTS[depth_kind].ba_window
         """Keyframes of the BA window (``BundleAdjustmentConfig.window_keyframes``; None picks by depth kind)."""
@@ -351,7 +361,7 @@ class LocalMapper:
         mp, cam, sf = self.map, self.camera, self.scale_factor
         ids = np.unique(point_ids)
         ids = ids[mp.alive[ids]]
-        ids = np.asarray([p for p in ids.tolist() if kf.id not in mp.obs[p]], np.int64)
+        ids = ids[~np.isin(ids, kf.point_ids)]  # not observed by kf yet (kf.point_ids mirrors mp.obs)
         if len(ids) == 0:
             return 0
         T_cw = inv_se3(kf.T_world_cam)
@@ -372,7 +382,7 @@ class LocalMapper:
             return 0
         pi, ki = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
         # The radius and the reprojection gate scale with the keypoint's pyramid level.
-        s = sf ** f.octave[ki]
+        s = self._octave_scale[f.octave[ki]]
         near = (pairs["v"] < self.cfg.fuse_radius_px * s)
         pi, ki, s = pi[near], ki[near], s[near]
         dist = hamming(mp.desc[ids[pi]], f.desc[ki])

@@ -145,13 +145,22 @@ class MapPoints:
         D = np.zeros((len(ids), max_obs, 32), np.uint8)
         C = np.zeros((len(ids), max_obs, 3))
         valid = np.zeros((len(ids), max_obs), bool)
+        rows, slots, kf_of, kp_of = [], [], [], []
         for i, p in enumerate(ids.tolist()):
-            items = sorted(self.obs[p].items())[-max_obs:]
-            for j, (kf_id, k) in enumerate(items):
-                kf = keyframes[kf_id]
-                D[i, j] = kf.features.desc[k]
-                C[i, j] = kf.T_world_cam[:3, 3]
-                valid[i, j] = True
+            for j, (kf_id, k) in enumerate(sorted(self.obs[p].items())[-max_obs:]):
+                rows.append(i)
+                slots.append(j)
+                kf_of.append(kf_id)
+                kp_of.append(k)
+        rows, slots, kf_of, kp_of = (np.asarray(a, np.int64) for a in (rows, slots, kf_of, kp_of))
+        # Gathered one keyframe at a time: a few dozen array copies instead of one per observation.
+        order = np.argsort(kf_of, kind="stable")
+        starts = np.flatnonzero(np.r_[True, kf_of[order][1:] != kf_of[order][:-1]])
+        for sel in np.split(order, starts[1:]):
+            kf = keyframes[int(kf_of[sel[0]])]
+            D[rows[sel], slots[sel]] = kf.features.desc[kp_of[sel]]
+            C[rows[sel], slots[sel]] = kf.T_world_cam[:3, 3]
+        valid[rows, slots] = True
         # Pairwise Hamming distances within each point's observations; the median over valid ones.
         a = D[:, :, None, :].repeat(max_obs, 2).reshape(-1, 32)
         b = D[:, None, :, :].repeat(max_obs, 1).reshape(-1, 32)
