@@ -494,6 +494,18 @@ def bench_frontend(
     run_bench(_shared_default(path, "kitti_odometry_06_f0000-0050_stereo", "a KITTI stereo root"), sequence, ba=ba)
 
 
+@bench_app.command("stereo")
+def bench_stereo_cmd(
+    path: Optional[Path] = typer.Argument(None, help="KITTI stereo root (default: kitti_odometry_06_f0000-0050_stereo in the shared data)."),
+    sequence: str = typer.Option("06", "--sequence", "-s"),
+    gap: list[int] = typer.Option([1, 3], "--gap", help="Frame gap of the PnP pairs (repeatable)."),
+) -> None:
+    """Stereo depth: sub-pixel error of SGBM and the sparse matcher on synthetic shifts, and two-frame PnP scale against the GT."""
+    from app.bench_stereo import bench_stereo
+
+    bench_stereo(_shared_default(path, "kitti_odometry_06_f0000-0050_stereo", "a KITTI stereo root"), sequence, tuple(gap))
+
+
 @bench_app.command("mapping")
 def bench_mapping_cmd(n_frames: int = typer.Option(150, "--n-frames", help="Frames of the synthetic loop.")) -> None:
     """Local BA's effect and cost on the synthetic loop with noisy and with learned-like drifting depth."""

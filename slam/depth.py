@@ -68,7 +68,7 @@ class DepthConfig(BaseModel):
     instead of mono. Off by default: the network knows KITTI's camera and roads only (trained on KITTI
     06), and gives other cameras and indoor scenes KITTI-scaled depth. ``configs/kitti_mono.yaml``
     turns it on: there, on KITTI 07 frames 0-159 started at frames 0-4, it gives ATE Sim(3) median
-    0.154 m at scale 0.99-1.02, against mono's 0.341 m (weights/MODEL_CARD.md)."""
+    0.154 m at scale 0.99-1.02, against mono's 0.334 m (weights/MODEL_CARD.md)."""
     net_backend: Literal["auto", "torch", "onnxruntime"] = "auto"
     """``source: net``: what runs the network. auto: onnxruntime when it is installed (the checkpoint
     is exported once, checked against torch and cached in ``~/.cache/semslam/onnx``), else torch;
@@ -94,6 +94,14 @@ class DepthConfig(BaseModel):
     """SGBM matching block size in pixels (odd)."""
     sgbm_downscale: int = Field(1, ge=1, le=4)
     """Run SGBM on images downscaled by this integer factor (faster, coarser)."""
+    disparity_offset_px: float = 0.0
+    """Stereo (dense and sparse): added to every measured disparity, depth = f b / (d + offset): a
+    calibration term of the rectified pair (a yaw of e rad between the rectified cameras shifts
+    every disparity by about f e). Leave it at 0 unless the pair's calibration says otherwise. On
+    KITTI 06 frames 0-50 (``configs/kitti_stereo.yaml``, ``--sync``) 0.08 px would take ATE SE(3) from
+    0.0710 to 0.0394 m (Sim(3) 0.0380 -> 0.0393 m, scale 0.9966 -> 0.9998), but that value is read off
+    the clip's ground truth; no estimate without it has found it (``semslam bench stereo``,
+    benchmarks/NOTES.md), so no preset sets it."""
 
     @model_validator(mode="after")
     def _depth_range(self) -> "DepthConfig":
@@ -166,7 +174,8 @@ class StereoDepth:
         if s > 1:
             disp = cv2.resize(disp, (frame.rgb.shape[1], frame.rgb.shape[0]), interpolation=cv2.INTER_NEAREST) * s
         with np.errstate(divide="ignore", invalid="ignore"):
-            depth = np.where(disp > 0.5, self.camera.fx * self.camera.baseline_m / disp, 0.0)
+            d = disp + self.cfg.disparity_offset_px
+            depth = np.where((disp > 0.5) & (d > 0), self.camera.fx * self.camera.baseline_m / d, 0.0)
         return validate_depth(depth, self.cfg.min_depth_m, self.cfg.max_depth_m)
 
 

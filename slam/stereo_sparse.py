@@ -24,7 +24,8 @@ its ``Frame::ComputeStereoMatches``:
    the two agree to a fraction of a level pixel).
 5. Outliers: matches whose SAD exceeds ``sad_outlier_factor`` (1.5 * 1.4) times the median SAD are
    dropped (the ``vDistIdx`` step of ``ComputeStereoMatches``).
-6. depth = fx b / disparity, 0 outside [min_depth, max_depth].
+6. depth = fx b / (disparity + offset), 0 outside [min_depth, max_depth]; the offset is the pair's
+   ``DepthConfig.disparity_offset_px`` (0 by default).
 
 Everything after the right image's ORB is vectorised over keypoints (numpy; one loop over the
 pyramid levels and none over keypoints).
@@ -67,11 +68,12 @@ class SparseStereo:
     """Depth of the left ORB keypoints of a rectified pair by matching right ORB keypoints (module docstring)."""
 
     def __init__(self, camera: Camera, feature_cfg: FeatureConfig, cfg: SparseStereoConfig,
-                 min_depth_m: float, max_depth_m: float):
+                 min_depth_m: float, max_depth_m: float, disparity_offset_px: float = 0.0):
         if not camera.baseline_m:
             raise DepthError("sparse stereo depth needs a stereo camera with a baseline; this dataset has none")
         self.camera, self.feature_cfg, self.cfg = camera, feature_cfg, cfg
         self.min_depth_m, self.max_depth_m = min_depth_m, max_depth_m
+        self.disparity_offset_px = disparity_offset_px
         self.bf = camera.fx * camera.baseline_m
         """fx * baseline: pixels times metres."""
         self.extractor = OrbExtractor(feature_cfg)
@@ -101,8 +103,10 @@ class SparseStereo:
         if len(il):
             il, disp = self._refine(left_gray, right_gray, feats.uv_raw[il], feats.octave[il].astype(np.int32),
                                     uv_r[ir, 0], il)
-            z = self.bf / disp
-            ok = (z >= self.min_depth_m) & (z <= self.max_depth_m)
+            disp = disp + self.disparity_offset_px
+            with np.errstate(divide="ignore"):
+                z = self.bf / disp
+            ok = (disp > 0) & (z >= self.min_depth_m) & (z <= self.max_depth_m)
             depth[il[ok]] = z[ok]
         self.timings_ms["sad"] = (time.perf_counter() - t2) * 1000.0
         return depth

@@ -71,7 +71,7 @@ class SlamSystem:
         keypoint_depth = None
         if cfg.depth.source == "stereo" and cfg.depth.stereo_matching == "sparse":
             self.sparse_stereo = SparseStereo(camera, cfg.frontend.features, cfg.depth.sparse,
-                                              cfg.depth.min_depth_m, cfg.depth.max_depth_m)
+                                              cfg.depth.min_depth_m, cfg.depth.max_depth_m, cfg.depth.disparity_offset_px)
             keypoint_depth = self.sparse_stereo.keypoint_depth
         self.frontend = Frontend(cfg.frontend, camera, depth_kind=kind, keypoint_depth=keypoint_depth)
         self._listeners: list[tuple[KeyframeListener, Prepare | None]] = []

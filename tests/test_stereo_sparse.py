@@ -1,5 +1,7 @@
 """Sparse stereo depth at ORB keypoints: a synthetic shifted pair, the frontend seam, and real KITTI 06 against SGBM."""
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -13,6 +15,7 @@ from slam.stereo_sparse import SparseStereo, SparseStereoConfig
 from slam.types import Camera, Frame
 
 KITTI_06 = shared_dir() / "data" / "kitti_odometry_06_f0000-0050_stereo"
+PRESET = Path(__file__).resolve().parents[1] / "configs" / "kitti_stereo.yaml"
 
 
 def _camera(w: int = 640, h: int = 480, fx: float = 500.0, baseline_m: float = 0.5) -> Camera:
@@ -123,3 +126,54 @@ def test_kitti_06_agrees_with_sgbm():
         rel = np.abs(z[both] - zd[both]) / zd[both]
         assert np.median(rel) < 0.04, f"frame {i}: median |z_sparse - z_sgbm| / z_sgbm = {np.median(rel):.3f}"
         assert np.mean(rel < 0.1) > 0.8
+
+
+def test_subpixel_errors_sparse_unbiased_sgbm_locked():
+    """``semslam bench stereo``'s synthetic-shift check on a textured image: the sparse matcher's
+    parabola refinement is unbiased to a few hundredths of a pixel; SGBM on the preset's half-size
+    pair locks to whole (half-size) pixels, so its error runs over several tenths."""
+    from app.bench_stereo import subpixel_errors
+    from app.config import load_config
+
+    cam = _camera()
+    depth_cfg = load_config(PRESET).slam.depth
+    fc = FeatureConfig(n_features=800)
+    errs = subpixel_errors(_textured(), cam, StereoDepth(depth_cfg, cam), SparseStereo(cam, fc, SparseStereoConfig(), 0.1, 40.0),
+                           fc, base_px=20.0, steps=8, border_px=40)
+    assert set(errs) == {"sgbm", "sparse"} and errs["sparse"].shape == (8,)
+    assert abs(np.mean(errs["sparse"])) < 0.03 and np.max(np.abs(errs["sparse"])) < 0.1, errs["sparse"]
+    assert np.max(np.abs(errs["sgbm"])) > 0.2, errs["sgbm"]
+
+
+@pytest.mark.skipif(not KITTI_06.exists(), reason=f"needs {KITTI_06}")
+def test_kitti_06_two_frame_scale_within_two_percent():
+    """Two-frame PnP on either matcher's depth gives translations within 2 % of the GT's (median of 8 pairs;
+    single pairs scatter by up to 5 %, and over the whole clip the sparse matcher's are 0.4-0.7 % long)."""
+    from app.bench_stereo import pair_scales
+    from app.config import load_config
+    from slam.datasets import build_dataset
+
+    ds = build_dataset("kitti", KITTI_06, "06")
+    preset = load_config(PRESET).slam
+    fc = preset.frontend.features.model_copy(update={"n_features": 2000})
+    res = pair_scales(ds, StereoDepth(preset.depth, ds.camera), SparseStereo(ds.camera, fc, SparseStereoConfig(), 0.5, 40.0),
+                      fc, gap=1, split_m=15.0, n_pairs=8)
+    for m in ("sgbm", "sparse"):
+        r = res[m]["all"]
+        assert r.shape == (8,) and np.isfinite(r).all()
+        assert abs(np.median(r) - 1.0) < 0.02, (m, r)
+
+
+@pytest.mark.parametrize("offset_px", [0.0, 0.5])
+def test_disparity_offset_enters_both_matchers(offset_px):
+    """``DepthConfig.disparity_offset_px``: depth = f b / (d + offset) for SGBM and the sparse matcher alike."""
+    cam, fc = _camera(), FeatureConfig(n_features=800)
+    d0 = 20.0
+    left, right = _shifted_pair(d0)
+    truth = cam.fx * cam.baseline_m / (d0 + offset_px)
+    dense = StereoDepth(DepthConfig(source="stereo", disparity_offset_px=offset_px), cam).depth(
+        Frame(0, 0.0, cv2.cvtColor(left, cv2.COLOR_GRAY2RGB), rgb_right=cv2.cvtColor(right, cv2.COLOR_GRAY2RGB)))
+    assert abs(np.median(dense[:, 80:][dense[:, 80:] > 0]) - truth) / truth < 0.01
+    feats = extract_features(OrbExtractor(fc), left, None, cam)
+    z = SparseStereo(cam, fc, SparseStereoConfig(), 0.1, 40.0, disparity_offset_px=offset_px).keypoint_depth(left, right, feats)
+    assert abs(np.median(z[z > 0]) - truth) / truth < 0.005
