@@ -18,10 +18,10 @@ slam:
       ba:
         window_keyframes: 25  # the scale rides on the window's overlap: five starts, ATE Sim(3) median 0.290 -> 0.239 m, scale 0.81-0.87 -> 0.92-0.97 (net); mono 0.418 -> 0.341 m
       net_depth_max_m: 40.0  # network depth counts out to 40 m, not the 3.2 m of RGB-D's virtual baseline
-      # BA's network-depth sigma, 1.2 z (the library's 2.0 z was chosen on the synthetic loop's drifting depth).
-      # KITTI 07, five starts, ATE Sim(3) median (SE(3) median): 0.3 z 0.82 m at start 0 (scale 1.14); 0.7 z
-      # 0.34-0.39 m (scale 1.03-1.04); 1.0 z 0.191 (0.72 m); 1.2 z 0.154 (0.260 m, scale 0.99-1.02); 1.5 z 0.168
-      # (0.54 m); 2.0 z 0.239 (2.13 m, scale 0.92-0.97). Chosen on KITTI 07 itself: no other KITTI images here.
-      depth_sigma_rel: 1.2
+      # BA's network-depth sigma comes with the network (its checkpoint's predictor.ba_depth_sigma_rel): the shipped
+      # one carries 1.2 z (KITTI 07, five starts, ATE Sim(3) median: 0.3 z 0.82 m at start 0; 0.7 z 0.34-0.39;
+      # 1.0 z 0.191; 1.2 z 0.154 (SE(3) 0.260 m, scale 0.99-1.02); 1.5 z 0.168; 2.0 z 0.239; chosen on KITTI 07
+      # itself: no other KITTI images here), one from `semslam train depth --from-run` 0.5 z. Setting
+      # slam.frontend.mapping.depth_sigma_rel here would override both.
 loops:
   graph_mode: sim3

@@ -13,6 +13,7 @@ net:
 predictor:
   input_hw: [128, 416]
   num_threads: 1                     # on a shared 2-core CPU one thread is much faster than two
+  ba_depth_sigma_rel: 1.2            # BA's depth sigma for this network (KITTI 07, five starts: ATE Sim(3) median 0.154 m, 0.239 at the default 2.0)
 train:
   - kind: stereo
     loader: kitti

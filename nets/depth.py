@@ -82,6 +82,9 @@ class PredictorConfig(BaseModel):
     """Network input (height, width), pixels; images are resized to it and depth back to theirs."""
     num_threads: int = Field(2, ge=1)
     """torch (or onnxruntime) CPU threads for inference."""
+    ba_depth_sigma_rel: float | None = Field(None, gt=0)
+    """This network's depth noise for local BA, sigma_z / z: what the tracker uses unless
+    ``slam.frontend.mapping.depth_sigma_rel`` is set (``slam.local_mapping``). None: the library's default."""
 
 
 ArchBuilder = Callable[[DepthNetConfig, bool], nn.Module]
@@ -232,6 +235,9 @@ def _resize_back(m: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
 
 class _CostLog:
     """Wall and thread-CPU time of every ``predict`` call, shared by both predictors."""
+
+    ba_depth_sigma_rel: float | None = None
+    """The checkpoint's ``PredictorConfig.ba_depth_sigma_rel`` (set by ``load_depth_predictor``)."""
 
     def _init_costs(self) -> None:
         self.last_ms = self.last_cpu_ms = 0.0
@@ -428,17 +434,20 @@ def load_depth_predictor(path: str, num_threads: int | None = None, input_hw: tu
     model, net_cfg, pred_cfg = model_from_checkpoint(ckpt, str(p))
     hw = tuple(input_hw or pred_cfg.input_hw)
     threads = num_threads or pred_cfg.num_threads
+    pred = None
     if backend != "torch":
         try:
             pred = OnnxDepthPredictor(_onnx_export_for(p, model, hw), threads, net_cfg)
             log.info("depth network %s from %s (input %dx%d, onnxruntime)", net_cfg.arch, p, *hw)
-            return pred
         except (DepthError, ImportError, OSError, RuntimeError) as e:
             if backend == "onnxruntime":
                 raise DepthError(f"{p}: cannot run on onnxruntime ({str(e).splitlines()[0][:160]})") from None
             log.warning("%s: running the depth network on torch, not onnxruntime (%s)", p, str(e).splitlines()[0][:160])
-    log.info("depth network %s from %s (input %dx%d, torch)", net_cfg.arch, p, *hw)
-    return DepthNetPredictor(model, hw, threads, net_cfg)
+    if pred is None:
+        log.info("depth network %s from %s (input %dx%d, torch)", net_cfg.arch, p, *hw)
+        pred = DepthNetPredictor(model, hw, threads, net_cfg)
+    pred.ba_depth_sigma_rel = pred_cfg.ba_depth_sigma_rel
+    return pred
 
 
 # ----------------------------------------------------------------------------------------------

@@ -98,14 +98,20 @@ class LocalMappingConfig(BaseModel):
     0.08 m). On KITTI 07 with the shipped net, 40 m gave ATE Sim(3) 0.392 m at scale 0.90 against
     0.595 m at 1.36; on the synthetic room with drifting depth it loses BA's gain (0.024 -> 0.059 m),
     so only the KITTI mono preset sets it."""
-    depth_sigma_rel: float = Field(2.0, ge=0)
-    """Learned depth: relative depth sigma (sigma_z = this * z) of BA's depth term. A network's errors
-    are not independent per frame (its scale drifts), so its depth should seed points and give the
-    scale on average while triangulation decides: on the synthetic loop with learned-like drifting
-    depth (noise 0.01 z^2, scale 1 -> 1.3, 150 frames) the Sim(3) ATE was 0.077 / 0.066 / 0.059 /
-    0.053 / 0.024 / 0.044 m at 0.1 / 0.3 / 0.5 / 1 / 2 / 5 (0.069 m without BA). On KITTI 07 with the
-    shipped network 1.2 is best (ATE Sim(3) median 0.154 m against 0.239 at 2, five starts), which
-    ``configs/kitti_mono.yaml`` sets (benchmarks/NOTES.md)."""
+    depth_sigma_rel: float | None = Field(None, ge=0)
+    """Learned depth: relative depth sigma (sigma_z = this * z) of BA's depth term. None: the network's
+    own value (``nets.depth.PredictorConfig.ba_depth_sigma_rel``, stored in its checkpoint), else
+    ``NET_DEPTH_SIGMA_REL``. The sigma belongs to the network: the shipped one carries 1.2 (KITTI 07,
+    five starts, ATE Sim(3) median 0.154 m against 0.239 at 2.0), a network fine-tuned by
+    ``train depth --from-run`` 0.5 (0.111 m against 0.181 at 1.2); benchmarks/NOTES.md."""
+
+
+NET_DEPTH_SIGMA_REL = 2.0
+"""BA's relative sigma of network depth when neither the config nor the network sets one. A network's
+errors are not independent per frame (its scale drifts), so its depth should seed points and give the
+scale on average while triangulation decides: on the synthetic loop with learned-like drifting depth
+(noise 0.01 z^2, scale 1 -> 1.3, 150 frames; ``semslam bench mapping``) the Sim(3) ATE was 0.077 /
+0.066 / 0.059 / 0.053 / 0.024 / 0.044 m at 0.1 / 0.3 / 0.5 / 1 / 2 / 5 (0.069 m without BA)."""
 
 
 def depth_range_m(cfg: LocalMappingConfig, depth_kind: DepthKind, baselines: float, baseline_m: float) -> float:
@@ -135,6 +141,8 @@ class LocalMapper:
         """scale_factor ** octave, by octave (a lookup instead of a power per keypoint)."""
         self.depth_kind = depth_kind
         self.depth_sigma_per_m2 = depth_sigma_per_m2
+        self.depth_sigma_rel = cfg.depth_sigma_rel if cfg.depth_sigma_rel is not None else NET_DEPTH_SIGMA_REL
+        """Network depth: BA's sigma_z / z (``LocalMappingConfig.depth_sigma_rel``)."""
         self.baseline_m = camera.baseline_m or virtual_baseline_m
         self.bf = camera.fx * self.baseline_m
         self.depth_max_m = depth_range_m(cfg, depth_kind, cfg.ba.depth_max_baselines, self.baseline_m)
@@ -214,6 +222,7 @@ class LocalMapper:
                 "ba_ms_max": float(ba.max()) if len(ba) else None, "ba_discarded": self.n_ba_discarded,
                 "ba_cpu_ms_median": float(np.median(self.ba_cpu_ms)) if self.ba_cpu_ms else None,
                 "keyframes_culled": self.n_culled_keyframes,
+                "net_depth_sigma_rel": self.depth_sigma_rel if self.depth_kind == "net" else None,
                 "points_seen_by_3_or_more_keyframes": int((n_obs >= 3).sum()),
                 "mean_observations_per_point": float(n_obs.mean()) if len(n_obs) else 0.0}
 
@@ -503,7 +512,7 @@ class LocalMapper:
             return sigma * self.cfg.stereo_disparity_sigma
         z = np.where(depth > 0, depth, 1.0)
         if self.depth_kind == "net":
-            sz = self.cfg.depth_sigma_rel * z
+            sz = self.depth_sigma_rel * z
         else:
             sz = self.depth_sigma_per_m2 * z ** 2
         return np.maximum(self.bf * sz / z ** 2, 1e-3)

@@ -73,6 +73,13 @@ class SlamSystem:
             self.sparse_stereo = SparseStereo(camera, cfg.frontend.features, cfg.depth.sparse,
                                               cfg.depth.min_depth_m, cfg.depth.max_depth_m, cfg.depth.disparity_offset_px)
             keypoint_depth = self.sparse_stereo.keypoint_depth
+        net_sigma = getattr(getattr(self.depth_source, "predictor", None), "ba_depth_sigma_rel", None)
+        if kind == "net" and cfg.frontend.mapping.depth_sigma_rel is None and net_sigma is not None:
+            # The network's own depth noise for BA (LocalMappingConfig.depth_sigma_rel).
+            log.info("local BA: network depth sigma %.2f z (from the network's checkpoint)", net_sigma)
+            mapping = cfg.frontend.mapping.model_copy(update={"depth_sigma_rel": float(net_sigma)})
+            cfg = cfg.model_copy(update={"frontend": cfg.frontend.model_copy(update={"mapping": mapping})})
+            self.cfg = cfg
         self.frontend = Frontend(cfg.frontend, camera, depth_kind=kind, keypoint_depth=keypoint_depth)
         self._listeners: list[tuple[KeyframeListener, Prepare | None]] = []
         self._init_ref_frame: Frame | None = None
