@@ -654,7 +654,8 @@ def _from_run_config(run_dir: Path, config: Optional[Path], sets: list[str]):
     init = metrics.get("depth_weights") or (str(default_depth_weights()) if default_depth_weights() else None)
     source = {"kind": "posed", "loader": d["loader"], "path": d.get("path"), "sequence": d.get("sequence"),
               "options": d.get("options") or {}, "start": frames[0], "stop": frames[-1] + 1,
-              "max_depth_m": 60.0, "poses_from": str(run_dir), "scale_to_network": init}
+              "max_depth_m": 60.0, "poses_from": str(run_dir), "scale_to_network": init,
+              "scale_per": "frame" if metrics.get("depth_source") == "mono" else "sequence"}
     base = config or Path(__file__).resolve().parents[1] / "configs" / "train_depth_from_run.yaml"
     data = yaml.safe_load(base.read_text()) or {}
     data.update({"train": [source], "val": [], "init_weights": init,

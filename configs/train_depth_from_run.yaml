@@ -11,6 +11,10 @@ net:
 predictor:
   input_hw: [128, 416]
   num_threads: 1
+  # BA's depth sigma the fine-tuned network carries (sigma_z / z). KITTI 07, the shipped network's run from
+  # frame 0 fine-tuned, then tracked from starts 0-4: ATE Sim(3) median 0.181 m at 1.2 z (the shipped
+  # network's own value), 0.111 m at 0.5 z (the shipped network: 0.154 m); benchmarks/NOTES.md.
+  ba_depth_sigma_rel: 0.5
 augment:
   rotation_prob: 0.0
   hflip_prob: 0.5

@@ -66,11 +66,16 @@ class DepthSourceConfig(BaseModel):
     ground truth (``semslam train depth --from-run``: depth learnt from the user's own video). Its
     frames must cover [start, stop); the depths then have the run's scale."""
     scale_to_network: str | None = None
-    """posed: a depth network (checkpoint path) that sets each frame's scale: the frame's sparse
-    depths (and its neighbours' translations) are multiplied by the median ratio of the network's
-    depth to them, so the structure comes from the poses and the scale from the network.
-    ``--from-run`` sets it to the network the run used: a run's poses carry its scale drift (KITTI
-    07: 15 % too long), which the network would otherwise learn."""
+    """posed: a depth network (checkpoint path) that sets the scale of the sparse depths (and of the
+    neighbours' translations), by the median ratio of its depth to them (``scale_per``), so the
+    structure comes from the poses and the scale from the network. ``--from-run`` sets it to the
+    network the run used: a monocular run's map has an arbitrary scale, which this makes metric."""
+    scale_per: Literal["frame", "sequence"] = "sequence"
+    """scale_to_network: one factor for the whole sequence (the median of the frames' ratios), or one per
+    frame. Per frame bakes the network's own frame-to-frame scale errors into the targets: on KITTI 07
+    (``--from-run`` on the shipped network's run from frame 0) the fine-tuned network then tracked at ATE
+    Sim(3) median 0.350 m over five starts against 0.181 m per sequence (BA depth sigma 1.2 z); its depth
+    on frames 100-159 had rel 0.121 against 0.093 (benchmarks/NOTES.md)."""
     photometric_neighbours: tuple[int, ...] = (-1, 1)
     """posed: frame offsets of the source images for the photometric loss (used when its weight > 0)."""
 
@@ -205,14 +210,17 @@ def load_source(cfg: DepthSourceConfig, with_neighbours: bool = False, cache_dir
             from nets.depth import load_depth_predictor
 
             teacher = load_depth_predictor(cfg.scale_to_network)
-        scales = []
-        for k in range(0, len(frames), cfg.step):
+        ks = list(range(0, len(frames), cfg.step))
+        frame_scale = {k: _median_scale(teacher.predict(rgbs[k]), points[k]) for k in ks
+                       if teacher is not None and len(points[k])}
+        if cfg.scale_per == "sequence" and frame_scale:
+            seq = float(np.median(list(frame_scale.values())))
+            frame_scale = {k: seq for k in frame_scale}
+        scales = list(frame_scale.values())
+        for k in ks:
             pts = points[k].copy()
-            s = 1.0
-            if teacher is not None and len(pts):
-                s = _median_scale(teacher.predict(rgbs[k]), pts)
-                pts[:, 2] *= s
-                scales.append(s)
+            s = frame_scale.get(k, 1.0)
+            pts[:, 2] *= s
             nb = []
             if with_neighbours:
                 for o in cfg.photometric_neighbours:

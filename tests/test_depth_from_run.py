@@ -46,8 +46,9 @@ def test_from_run_config_takes_the_runs_data_and_poses(run_dir):
 
 
 def test_sparse_depths_take_the_networks_scale(run_dir):
-    """scale_to_network (what --from-run sets): each frame's sparse depths are scaled so that their
-    median ratio to the network's depth is 1; the run's own scale is gone, its structure kept."""
+    """scale_to_network (what --from-run sets): the sparse depths are scaled by their median ratio to
+    the network's depth, one factor per frame (scale_per: frame) or the median of those for the whole
+    sequence (the default); the run's own scale is gone, its structure kept."""
     shipped = default_depth_weights()
     if shipped is None:
         pytest.skip("weights/depth_mobilenet_kitti.pth is not in this checkout")
@@ -58,19 +59,26 @@ def test_sparse_depths_take_the_networks_scale(run_dir):
                 stop=24, step=8, poses_from=str(run_dir), min_depth_m=0.01, max_depth_m=1e4,  # frames 4, 12, 20
                 sparse={"baselines_m": (0.2, 0.4), "min_depth_m": 0.1})
     plain = load_source(DepthSourceConfig(**base))
-    scaled = load_source(DepthSourceConfig(**base, scale_to_network=str(shipped)))
+    per_frame = load_source(DepthSourceConfig(**base, scale_to_network=str(shipped), scale_per="frame"))
+    per_seq = load_source(DepthSourceConfig(**base, scale_to_network=str(shipped)))
     net = load_depth_predictor(str(shipped))
-    assert len(plain) == len(scaled) == 3
-    for a, b in zip(plain, scaled):
+    assert len(plain) == len(per_frame) == len(per_seq) == 3
+    ratios = []
+    for a, b in zip(plain, per_frame):
         r = _median_scale(net.predict(a.rgb), a.points)
+        ratios.append(r)
         assert len(a.points) > 20 and abs(r - 1) > 0.05  # a KITTI network on the room: another scale
         np.testing.assert_allclose(b.points[:, :2], a.points[:, :2])
         np.testing.assert_allclose(b.points[:, 2], a.points[:, 2] * r, rtol=1e-5)
         assert abs(_median_scale(net.predict(b.rgb), b.points) - 1) < 1e-3
+    assert max(ratios) - min(ratios) > 1e-3  # the frames' factors differ, so the two modes do
+    for a, c in zip(plain, per_seq):
+        np.testing.assert_allclose(c.points[:, 2], a.points[:, 2] * np.median(ratios), rtol=1e-5)
     from app.cli import _from_run_config
 
     cfg = _from_run_config(run_dir, None, [])
     assert cfg.train[0].scale_to_network == cfg.init_weights == str(shipped)
+    assert cfg.train[0].scale_per == "sequence"  # the run (sensor depth) has a consistent scale
 
 
 def test_train_depth_from_run_writes_weights_that_run(run_dir, capsys):
@@ -83,8 +91,33 @@ def test_train_depth_from_run_writes_weights_that_run(run_dir, capsys):
     assert r.code == 0, r.err
     out = run_dir / "depth_from_run.pth"
     assert out.is_file() and f"--depth-weights {out}" in r.out
-    depth = load_depth_predictor(str(out)).predict(np.full((240, 320, 3), 128, np.uint8))
+    net = load_depth_predictor(str(out))
+    depth = net.predict(np.full((240, 320, 3), 128, np.uint8))
     assert depth.shape == (240, 320) and np.isfinite(depth).all() and (depth > 0).all()
+    # The fine-tuned network carries its own BA depth sigma (configs/train_depth_from_run.yaml), tighter than the shipped one's.
+    assert net.ba_depth_sigma_rel == 0.5 and load_depth_predictor(str(default_depth_weights())).ba_depth_sigma_rel == 1.2
+
+
+def test_ba_takes_the_networks_depth_sigma_unless_the_config_sets_one():
+    from slam.depth import DepthConfig
+    from slam.system import SlamConfig, SlamSystem
+    from slam.types import Camera
+
+    class Net:  # a stand-in predictor: only its checkpoint's sigma matters here
+        ba_depth_sigma_rel = 0.7
+
+        def predict(self, rgb):
+            return np.ones(rgb.shape[:2], np.float32)
+
+    cam = Camera(K=np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]]), width=320, height=240)
+    cfg = SlamConfig(depth=DepthConfig(source="net", weights="unused.pth"))
+    assert SlamSystem(cfg, cam, predictor=Net()).frontend.mapper.depth_sigma_rel == 0.7
+    Net.ba_depth_sigma_rel = None
+    assert SlamSystem(cfg, cam, predictor=Net()).frontend.mapper.depth_sigma_rel == 2.0  # NET_DEPTH_SIGMA_REL
+    Net.ba_depth_sigma_rel = 0.7
+    set_ = cfg.model_copy(deep=True)
+    set_.frontend.mapping.depth_sigma_rel = 1.5
+    assert SlamSystem(set_, cam, predictor=Net()).frontend.mapper.depth_sigma_rel == 1.5
 
 
 def test_from_run_on_a_folder_that_is_no_run(tmp_path, capsys):
