@@ -124,3 +124,24 @@ def test_from_run_on_a_folder_that_is_no_run(tmp_path, capsys):
     r = run_cli(capsys, "train", "depth", "--from-run", tmp_path)
     lines = [x for x in r.err.splitlines() if x.startswith("semslam:")]
     assert r.code == 2 and len(lines) == 1 and "not a semslam results folder" in lines[0] and str(tmp_path) in lines[0], r.err
+
+
+def test_from_run_on_a_monocular_run_scales_per_frame_and_warns(run_dir, tmp_path, capsys):
+    """A run tracked without depth has a drifting, arbitrary scale: one factor per frame, and a warning
+    (on KITTI 07 such a run made a worse teacher than the network itself; benchmarks/NOTES.md)."""
+    import json
+    import shutil
+
+    from app.cli import _from_run_config
+
+    mono = tmp_path / "mono_run"
+    shutil.copytree(run_dir, mono)
+    m = json.loads((mono / "metrics.json").read_text())
+    m["depth_source"] = "mono"
+    (mono / "metrics.json").write_text(json.dumps(m))
+    cfg = _from_run_config(mono, None, [])
+    assert cfg.train[0].scale_per == "frame"
+    err = capsys.readouterr().err
+    assert "without depth" in err and str(mono) in err
+    _from_run_config(run_dir, None, [])
+    assert "without depth" not in capsys.readouterr().err
