@@ -2,6 +2,7 @@
 
 import json
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -129,6 +130,24 @@ def test_net_and_allowed_auto_use_the_shipped_network_without_weights(tmp_path, 
     net = m["depth_net"]
     assert net["weights"] == str(shipped) and net["calls"] == 3 and net["input_hw"] == [128, 416]
     assert 0 < net["cpu_ms_median"] and 0 < net["ms_median"]
+
+
+def test_weights_given_through_a_link_are_recorded_as_the_real_file(tmp_path):
+    """--depth-weights results/.../latest/W: the run records W's real path, since ``latest`` moves to
+    the new run's own folder (where a later --from-run would find no W)."""
+    from slam.paths import default_depth_weights
+
+    shipped = default_depth_weights()
+    assert shipped is not None, "weights/depth_mobilenet_kitti.pth is missing from the checkout"
+    (tmp_path / "old_run").mkdir()
+    (tmp_path / "old_run" / "w.pth").symlink_to(shipped)
+    (tmp_path / "latest").symlink_to(tmp_path / "old_run")
+    given = str(tmp_path / "latest" / "w.pth")
+    cfg = load_config(None, {"dataset": {"loader": "synthetic"}, "detector": {"name": "none"},
+                             "slam": {"depth": {"source": "net", "weights": given}},
+                             "output": {"out_dir": str(tmp_path / "out"), "plots": False}})
+    p = Pipeline(cfg, dataset=build_dataset("synthetic", None, n_frames=4, width=320, height=240))
+    assert p.cfg.slam.depth.weights == str(Path(shipped).resolve()) != given
 
 
 def test_net_without_any_weights_names_what_is_missing(tmp_path):
