@@ -652,14 +652,15 @@ def _from_run_config(run_dir: Path, config: Optional[Path], sets: list[str]):
     if len(frames) < 10:
         raise ConfigError(f"--from-run {run_dir}: the run tracked {len(frames)} frames; fine-tuning needs at least 10")
     init = metrics.get("depth_weights") or (str(default_depth_weights()) if default_depth_weights() else None)
-    if metrics.get("depth_source") == "mono":
+    mono = metrics.get("depth_source") == "mono"
+    if mono:
         typer.echo(f"warning: --from-run {run_dir}: the run was tracked without depth (--depth mono); on KITTI 07 "
                    "fine-tuning on such a run made the network worse than the one it starts from (benchmarks/NOTES.md); "
                    "a run tracked with that network (--depth net) is the better teacher", err=True)
     source = {"kind": "posed", "loader": d["loader"], "path": d.get("path"), "sequence": d.get("sequence"),
               "options": d.get("options") or {}, "start": frames[0], "stop": frames[-1] + 1,
               "max_depth_m": 60.0, "poses_from": str(run_dir), "scale_to_network": init,
-              "scale_per": "frame" if metrics.get("depth_source") == "mono" else "sequence"}
+              "scale_per": "frame" if mono else "sequence"}
     base = config or Path(__file__).resolve().parents[1] / "configs" / "train_depth_from_run.yaml"
     data = yaml.safe_load(base.read_text()) or {}
     data.update({"train": [source], "val": [], "init_weights": init,

@@ -196,10 +196,10 @@ class Pipeline:
         if resolved == "net" and not depth.weights and shipped is not None:
             log.info("depth net: the shipped model %s", shipped)
             update["weights"] = str(shipped)
-        elif depth.weights and str(Path(depth.weights).expanduser().resolve()) != depth.weights:
+        elif depth.weights and (real := str(Path(depth.weights).expanduser().resolve())) != depth.weights:
             # Recorded as the real file: a path through results/.../latest would point into this run's
             # own folder once it becomes the latest (and break a later --from-run on it).
-            update["weights"] = str(Path(depth.weights).expanduser().resolve())
+            update["weights"] = real
         if update:
             cfg = cfg.model_copy(update={"slam": cfg.slam.model_copy(update={"depth": depth.model_copy(update=update)})})
             self.cfg = cfg

@@ -213,10 +213,9 @@ def load_source(cfg: DepthSourceConfig, with_neighbours: bool = False, cache_dir
         ks = list(range(0, len(frames), cfg.step))
         frame_scale = {k: _median_scale(teacher.predict(rgbs[k]), points[k]) for k in ks
                        if teacher is not None and len(points[k])}
-        if cfg.scale_per == "sequence" and frame_scale:
-            seq = float(np.median(list(frame_scale.values())))
-            frame_scale = {k: seq for k in frame_scale}
-        scales = list(frame_scale.values())
+        scales = list(frame_scale.values())  # the frames' own ratios, for the log
+        if cfg.scale_per == "sequence" and scales:
+            frame_scale = dict.fromkeys(frame_scale, float(np.median(scales)))
         for k in ks:
             pts = points[k].copy()
             s = frame_scale.get(k, 1.0)
@@ -232,8 +231,8 @@ def load_source(cfg: DepthSourceConfig, with_neighbours: bool = False, cache_dir
             samples.append(DepthSample(rgbs[k], K, points=pts, neighbours=nb, name=f"{tag}/{cfg.start + k}"))
         log.info("%s: %d frames, %.0f sparse depths per frame", tag, len(samples), np.mean([len(s.points) for s in samples]))
         if scales:
-            log.info("%s: sparse depths scaled to %s: median factor %.3f (%.3f-%.3f)", tag, cfg.scale_to_network,
-                     np.median(scales), min(scales), max(scales))
+            log.info("%s: sparse depths scaled to %s per %s: median factor %.3f (frames %.3f-%.3f)", tag,
+                     cfg.scale_to_network, cfg.scale_per, np.median(scales), min(scales), max(scales))
     return samples
 
 
