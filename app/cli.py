@@ -506,6 +506,17 @@ def bench_stereo_cmd(
     bench_stereo(_shared_default(path, "kitti_odometry_06_f0000-0050_stereo", "a KITTI stereo root"), sequence, tuple(gap))
 
 
+@bench_app.command("ba")
+def bench_ba_cmd(
+    size: list[int] = typer.Option([5, 15, 25], "--size", help="Free keyframes of a window (repeatable)."),
+    repeats: int = typer.Option(5, "--repeats", min=1, help="Solves per solver and window."),
+) -> None:
+    """Local BA: gtsam's solver against the numpy Schur solver on the same synthetic KITTI-like windows, time and agreement."""
+    from app.bench_ba import bench_ba
+
+    bench_ba(tuple(size), repeats)
+
+
 @bench_app.command("mapping")
 def bench_mapping_cmd(n_frames: int = typer.Option(150, "--n-frames", help="Frames of the synthetic loop.")) -> None:
     """Local BA's effect and cost on the synthetic loop with noisy and with learned-like drifting depth."""

@@ -26,6 +26,7 @@ order, bit-for-bit deterministic.
 from __future__ import annotations
 
 import logging
+import os
 import queue
 import signal
 import threading
@@ -175,7 +176,8 @@ class KeyframeWorker:
 
 
 class BundleAdjustProcess:
-    """Local BA solved in one persistent child process (gtsam holds the GIL, so a thread would stall tracking).
+    """Local BA solved in one persistent child process (gtsam holds the GIL through a solve, and the numpy
+    solver through its many small steps, so a thread would stall tracking).
 
     ``solve(pb, K, baseline_m, cfg)`` has ``slam.bundle_adjustment.bundle_adjust``'s signature;
     the problem and the result are numpy arrays, a few hundred kB to pickle per keyframe. The child
@@ -188,8 +190,11 @@ class BundleAdjustProcess:
         import subprocess
         import sys
 
+        # One BLAS thread: the child is one of the run's workers, and BA's products are small; an idle
+        # OpenBLAS thread spins and takes a core from tracking (``RunConfig.blas_threads``).
+        env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
         self._p = subprocess.Popen([sys.executable, "-m", "slam.concurrency"], stdin=subprocess.PIPE,
-                                   stdout=subprocess.PIPE, start_new_session=True)
+                                   stdout=subprocess.PIPE, start_new_session=True, env=env)
 
     def solve(self, pb, K, baseline_m, cfg):
         _send(self._p.stdin, (pb, K, baseline_m, cfg))

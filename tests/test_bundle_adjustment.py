@@ -116,3 +116,39 @@ def test_monocular_observations_with_two_fixed_keyframes(stereo_fraction):
     res = bundle_adjust(pb, K, BASELINE, BundleAdjustmentConfig(iterations=15, refine_iterations=5))
     t1, r1 = _errors(gt, res.poses)
     assert t1 < 0.01 and r1 < 0.2, (t1, r1)
+
+
+@pytest.mark.parametrize("stereo_fraction,outliers", [(0.5, 0.0), (0.5, 0.15), (0.0, 0.1)])
+def test_schur_solver_reaches_gtsam_minimum(stereo_fraction, outliers):
+    """The numpy Schur-complement LM and gtsam's LM on the same factors: the same steps, the same answer."""
+    gt, pts, pb, rng = _scene(seed=4, stereo_fraction=stereo_fraction)
+    if stereo_fraction == 0.0:
+        pb.fixed = {0, 1}
+    bad = (rng.random(len(pb.obs_kf)) < outliers) & (pb.obs_kf != 0)
+    pb.uv = pb.uv + bad[:, None] * rng.uniform(15, 40, (len(bad), 2)) * rng.choice([-1, 1], (len(bad), 2))
+    pb.sigma_px = pb.sigma_px * rng.uniform(0.8, 2.0, len(pb.sigma_px))  # per-observation sigmas
+    pb.poses = {k: (T if k in pb.fixed else _perturb(T, rng, 0.5, 0.03)) for k, T in gt.items()}
+    pb.points = pts + rng.normal(size=pts.shape) * 0.05
+    cfg = BundleAdjustmentConfig(iterations=10, refine_iterations=10)  # run to convergence
+    a = bundle_adjust(pb, K, BASELINE, cfg.model_copy(update={"solver": "gtsam"}))
+    b = bundle_adjust(pb, K, BASELINE, cfg)
+    assert cfg.solver == "schur" and "failed" not in a.stats and "failed" not in b.stats
+    assert np.array_equal(a.inlier, b.inlier)
+    assert abs(a.chi2_after - b.chi2_after) < 1e-3 * a.chi2_after
+    t, r = _errors(a.poses, b.poses)
+    assert t < 1e-4 and r < 1e-3, (t, r)  # against the 30 mm, 0.5 deg perturbation
+    # Points held by two or more inlier observations agree to a small part of their own error (both
+    # stop at gtsam's 1e-5 relative decrease); one whose observations all fail the chi-square test is
+    # free along its ray in either solver (the map erases those observations).
+    held = np.bincount(pb.obs_pt[a.inlier], minlength=len(pts)) >= 2
+    d = np.linalg.norm(a.points - b.points, axis=1)[held]
+    assert held.mean() > 0.8 and np.median(d) < 1e-4
+    assert (d < 0.05 * np.linalg.norm(a.points - pts, axis=1)[held]).all()
+
+
+def test_bench_ba_solvers_agree_on_a_kitti_like_window():
+    from app.bench_ba import bench_ba
+
+    out = bench_ba((4,), repeats=1)[4]
+    assert out["observations"] > 1000 and out["max_pose_diff_m"] < 1e-3
+    assert abs(out["chi2_after"]["gtsam"] - out["chi2_after"]["schur"]) < 1e-2 * out["chi2_after"]["gtsam"]
