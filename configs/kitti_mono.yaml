@@ -10,7 +10,7 @@ dataset:
 slam:
   depth:
     source: auto  # --depth-weights W: that net; else the shipped net (below); a stereo sequence: its pair; --depth mono: none
-    auto_shipped_net: true  # KITTI 07, five start frames: ATE Sim(3) median 0.154 m (scale 0.99-1.02) against mono's 0.334 m
+    auto_shipped_net: true  # KITTI 07, five start frames: ATE Sim(3) median 0.164 m (scale 0.99-1.02) against mono's 0.364 m
     max_depth_m: 40.0
   frontend:
     kf_min_translation_m: 1.5  # the car moves ~1 m a frame: 0.5 m made 128 keyframes of 160 frames (net: ATE Sim(3) 0.392 m); 1.5 m gives 74 (0.339 m on torch, 0.245 m on onnxruntime)

@@ -68,7 +68,7 @@ class DepthConfig(BaseModel):
     instead of mono. Off by default: the network knows KITTI's camera and roads only (trained on KITTI
     06), and gives other cameras and indoor scenes KITTI-scaled depth. ``configs/kitti_mono.yaml``
     turns it on: there, on KITTI 07 frames 0-159 started at frames 0-4, it gives ATE Sim(3) median
-    0.154 m at scale 0.99-1.02, against mono's 0.334 m (weights/MODEL_CARD.md)."""
+    0.164 m at scale 0.99-1.02, against mono's 0.364 m (weights/MODEL_CARD.md)."""
     net_backend: Literal["auto", "torch", "onnxruntime"] = "auto"
     """``source: net``: what runs the network. auto: onnxruntime when it is installed (the checkpoint
     is exported once, checked against torch and cached in ``~/.cache/semslam/onnx``), else torch;

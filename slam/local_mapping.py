@@ -103,7 +103,8 @@ class LocalMappingConfig(BaseModel):
     own value (``nets.depth.PredictorConfig.ba_depth_sigma_rel``, stored in its checkpoint), else
     ``NET_DEPTH_SIGMA_REL``. The sigma belongs to the network: the shipped one carries 1.2 (KITTI 07,
     five starts, ATE Sim(3) median 0.154 m against 0.239 at 2.0), a network fine-tuned by
-    ``train depth --from-run`` 0.5 (0.111 m against 0.181 at 1.2); benchmarks/NOTES.md."""
+    ``train depth --from-run`` 0.5 (0.111 m against 0.181 at 1.2); measured with the gtsam BA solver,
+    benchmarks/NOTES.md."""
 
 
 NET_DEPTH_SIGMA_REL = 2.0
