@@ -14,6 +14,7 @@ from __future__ import annotations
 import time
 
 import numpy as np
+import threadpoolctl
 from rich.console import Console
 from rich.table import Table
 
@@ -98,25 +99,32 @@ def _max_pose_diff(a: dict[int, np.ndarray], b: dict[int, np.ndarray]) -> float:
 def bench_ba(sizes: tuple[int, ...] = (5, 15, 25), repeats: int = 5) -> dict:
     """Print and return the figures of the module docstring for windows of ``sizes`` free keyframes."""
     console = Console()
-    tab = Table(title="local BA, gtsam against the numpy Schur solver (same problem, 2 + 1 iterations; median of repeats)")
-    for c in ("free kf", "points", "observations", "gtsam ms", "schur ms", "speed-up", "max pose diff m", "chi2 after (gtsam / schur)"):
-        tab.add_column(c)
+    tab = Table(title="local BA: gtsam against the numpy Schur solver, the same problem, 2 + 1 iterations (ms: median of repeats)")
+    for c in ("free kf", "points", "obs", "gtsam ms", "schur ms", "x", "pose diff m", "chi2 gtsam / schur"):
+        tab.add_column(c, no_wrap=True)
     out = {}
     cfg = BundleAdjustmentConfig(iterations=2, refine_iterations=1)
-    for n in sizes:
-        pb, _, _ = window(n, seed=n)
-        times: dict[str, list[float]] = {"gtsam": [], "schur": []}
-        res = {}
-        for r in range(repeats):
-            for solver in (("gtsam", "schur") if r % 2 == 0 else ("schur", "gtsam")):
-                t0 = time.perf_counter()
-                res[solver] = bundle_adjust(pb, K, VIRTUAL_BASELINE_M, cfg.model_copy(update={"solver": solver}))
-                times[solver].append((time.perf_counter() - t0) * 1000.0)
-        ms = {s: float(np.median(v)) for s, v in times.items()}
-        chi2 = {s: res[s].chi2_after for s in res}
-        diff = _max_pose_diff(res["gtsam"].poses, res["schur"].poses)
-        out[n] = {"points": len(pb.points), "observations": len(pb.obs_kf), "ms": ms, "max_pose_diff_m": diff, "chi2_after": chi2}
-        tab.add_row(str(n), str(len(pb.points)), str(len(pb.obs_kf)), f"{ms['gtsam']:.1f}", f"{ms['schur']:.1f}",
-                    f"{ms['gtsam'] / ms['schur']:.2f}", f"{diff:.1e}", f"{chi2['gtsam']:.1f} / {chi2['schur']:.1f}")
+    with threadpoolctl.threadpool_limits(1, user_api="blas"):  # as in a run (RunConfig.blas_threads, the BA process)
+        for n in sizes:
+            out[n] = _one_size(n, repeats, cfg, tab)
     console.print(tab)
     return out
+
+
+def _one_size(n: int, repeats: int, cfg: BundleAdjustmentConfig, tab: Table) -> dict:
+    """Both solvers on one window of ``n`` free keyframes, alternating; its row added to ``tab``."""
+    pb, _, _ = window(n, seed=n)
+    times: dict[str, list[float]] = {"gtsam": [], "schur": []}
+    res = {}
+    for r in range(repeats):
+        for solver in (("gtsam", "schur") if r % 2 == 0 else ("schur", "gtsam")):
+            t0 = time.perf_counter()
+            res[solver] = bundle_adjust(pb, K, VIRTUAL_BASELINE_M, cfg.model_copy(update={"solver": solver}))
+            times[solver].append((time.perf_counter() - t0) * 1000.0)
+    ms = {s: float(np.median(v)) for s, v in times.items()}
+    chi2 = {s: res[s].chi2_after for s in res}
+    diff = _max_pose_diff(res["gtsam"].poses, res["schur"].poses)
+    row = {"points": len(pb.points), "observations": len(pb.obs_kf), "ms": ms, "max_pose_diff_m": diff, "chi2_after": chi2}
+    tab.add_row(str(n), str(len(pb.points)), str(len(pb.obs_kf)), f"{ms['gtsam']:.1f}", f"{ms['schur']:.1f}",
+                f"{ms['gtsam'] / ms['schur']:.2f}", f"{diff:.1e}", f"{chi2['gtsam']:.1f} / {chi2['schur']:.1f}")
+    return row
