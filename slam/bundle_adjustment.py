@@ -27,6 +27,7 @@ Poses are ``T_world_cam`` (4, 4) float64, points world metres. This module and
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -36,9 +37,14 @@ import numpy as np
 from gtsam.symbol_shorthand import L, X
 from pydantic import BaseModel, ConfigDict, Field
 
+log = logging.getLogger(__name__)
+
 CHI2_MONO, CHI2_STEREO = 5.991, 7.815
 WIDE_WINDOW_KEYFRAMES = 25
 """The default BA window of monocular mode (``BundleAdjustmentConfig.window_keyframes``)."""
+SCHUR_MAX_DENSE_BYTES = 512 * 2**20
+"""The numpy solver keeps the Schur product's factor dense, 6 (C + 1) x 3 P float64 for C free keyframes and P
+points (about 10 MB for KITTI 07's 25-keyframe windows); a window beyond this goes to gtsam's sparse elimination."""
 
 
 class BundleAdjustmentConfig(BaseModel):
@@ -71,7 +77,7 @@ class BundleAdjustmentConfig(BaseModel):
     solver: Literal["schur", "gtsam"] = "schur"
     """``schur``: Levenberg-Marquardt on the reduced camera system in vectorised numpy (``_SchurLM``);
     ``gtsam``: the same problem as gtsam factors, solved by gtsam's Levenberg-Marquardt with the same
-    parameters. Both reach the same minimum; on the 71 windows of a KITTI 07 run (up to 25 free
+    parameters (and schur hands a window past ``SCHUR_MAX_DENSE_BYTES`` to gtsam). Both reach the same minimum; on the 71 windows of a KITTI 07 run (up to 25 free
     keyframes, 12k observations) schur took 142 against gtsam's 394 ms a window, alternating, on one
     BLAS thread (gtsam 258-450 ms and schur 120-180 ms as the host's speed moved)."""
     depth_max_baselines: float = Field(40.0, ge=0)
@@ -165,8 +171,13 @@ def bundle_adjust(pb: BAProblem, K: np.ndarray, baseline_m: float, cfg: BundleAd
     stereo = ~np.isnan(pb.u_right)
     chi2_0, _ = residual_chi2(pb.poses, pb.points, pb, K, bf)
 
+    n_free = sum(k not in pb.fixed for k in pb.poses)
+    solver = cfg.solver
+    if solver == "schur" and 6 * (n_free + 1) * 3 * len(pb.points) * 8 > SCHUR_MAX_DENSE_BYTES:
+        log.info("local BA: %d keyframes and %d points are too many for the dense Schur product; solved by gtsam", n_free, len(pb.points))
+        solver = "gtsam"
     try:
-        solve = _SchurLM(pb, K, bf).solve if cfg.solver == "schur" else _GtsamLM(pb, K, baseline_m).solve
+        solve = _SchurLM(pb, K, bf).solve if solver == "schur" else _GtsamLM(pb, K, baseline_m).solve
         t_build = (time.perf_counter() - t0) * 1000.0
         poses, pts, iterations = solve(np.ones(len(pb.obs_kf), bool), cfg.iterations, pb.poses, pb.points)
         chi2, front = residual_chi2(poses, pts, pb, K, bf)
@@ -184,7 +195,7 @@ def bundle_adjust(pb: BAProblem, K: np.ndarray, baseline_m: float, cfg: BundleAd
     free = {k: T for k, T in poses.items() if k not in pb.fixed}
     return BAResult(free, pts, inlier, float(chi2_0.sum()), float(chi2[inlier].sum()),
                     (time.perf_counter() - t0) * 1000.0,
-                    {"iterations": iterations, "build_ms": t_build, "observations": len(pb.obs_kf), "outliers": int((~inlier).sum()),
+                    {"solver": solver, "iterations": iterations, "build_ms": t_build, "observations": len(pb.obs_kf), "outliers": int((~inlier).sum()),
                      "free_keyframes": len(free), "fixed_keyframes": len(pb.fixed), "points": len(pb.points)})
 
 

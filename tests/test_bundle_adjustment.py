@@ -152,3 +152,17 @@ def test_bench_ba_solvers_agree_on_a_kitti_like_window():
     out = bench_ba((4,), repeats=1)[4]
     assert out["observations"] > 1000 and out["max_pose_diff_m"] < 1e-3
     assert abs(out["chi2_after"]["gtsam"] - out["chi2_after"]["schur"]) < 1e-2 * out["chi2_after"]["gtsam"]
+
+
+def test_a_window_too_large_for_the_dense_schur_product_goes_to_gtsam(monkeypatch):
+    import slam.bundle_adjustment as ba
+
+    gt, pts, pb, rng = _scene(seed=5)
+    pb.poses = {k: (T if k == 0 else _perturb(T, rng, 0.5, 0.03)) for k, T in gt.items()}
+    cfg = BundleAdjustmentConfig(iterations=10, refine_iterations=5)
+    assert bundle_adjust(pb, K, BASELINE, cfg).stats["solver"] == "schur"
+    monkeypatch.setattr(ba, "SCHUR_MAX_DENSE_BYTES", 1000)
+    res = bundle_adjust(pb, K, BASELINE, cfg)
+    ref = bundle_adjust(pb, K, BASELINE, cfg.model_copy(update={"solver": "gtsam"}))
+    assert res.stats["solver"] == "gtsam" and all(np.array_equal(res.poses[k], ref.poses[k]) for k in ref.poses)
+    assert res.chi2_after < 0.5 * res.chi2_before
