@@ -43,6 +43,7 @@ def window(n_free: int, n_fixed: int = 5, points_per_kf: int = 100, seed: int = 
         T[:3, :3] = np.array([[np.cos(yaw), 0, np.sin(yaw)], [0, 1, 0], [-np.sin(yaw), 0, np.cos(yaw)]]) @ _rot(rng, 0.2)
         T[:3, 3] = [5.0 * np.sin(yaw), 0.02 * rng.normal(), 1.0 * k]
         poses[k] = T
+    T_cw = {k: inv_se3(T) for k, T in poses.items()}
     obs_kf, obs_pt, uv, ur, sig, sig_d, pts = [], [], [], [], [], [], []
     for k in range(n_kf):
         for _ in range(points_per_kf):
@@ -52,7 +53,7 @@ def window(n_free: int, n_fixed: int = 5, points_per_kf: int = 100, seed: int = 
             track = range(k, min(n_kf, k + int(rng.integers(2, 9))))
             seen = []
             for j in track:
-                p, zj = project(K, inv_se3(poses[j]), X[None])
+                p, zj = project(K, T_cw[j], X[None])
                 if zj[0] > 1 and 0 <= p[0, 0] < WIDTH and 0 <= p[0, 1] < HEIGHT:
                     seen.append((j, p[0], zj[0]))
             if len(seen) < 2:

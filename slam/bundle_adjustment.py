@@ -168,7 +168,7 @@ def bundle_adjust(pb: BAProblem, K: np.ndarray, baseline_m: float, cfg: BundleAd
     """Solve ``pb`` (module docstring). K: (3, 3) float64; baseline_m: of the stereo factors (real or virtual)."""
     t0 = time.perf_counter()
     bf = K[0, 0] * baseline_m
-    stereo = ~np.isnan(pb.u_right)
+    bound = np.where(np.isnan(pb.u_right), CHI2_MONO, CHI2_STEREO)
     chi2_0, _ = residual_chi2(pb.poses, pb.points, pb, K, bf)
 
     n_free = sum(k not in pb.fixed for k in pb.poses)
@@ -181,12 +181,12 @@ def bundle_adjust(pb: BAProblem, K: np.ndarray, baseline_m: float, cfg: BundleAd
         t_build = (time.perf_counter() - t0) * 1000.0
         poses, pts, iterations = solve(np.ones(len(pb.obs_kf), bool), cfg.iterations, pb.poses, pb.points)
         chi2, front = residual_chi2(poses, pts, pb, K, bf)
-        inlier = front & (chi2 < np.where(stereo, CHI2_STEREO, CHI2_MONO))
+        inlier = front & (chi2 < bound)
         if cfg.refine_iterations and inlier.sum() >= 6:
             poses, pts, it2 = solve(inlier, cfg.refine_iterations, poses, pts)
             iterations += it2
             chi2, front = residual_chi2(poses, pts, pb, K, bf)
-            inlier = front & (chi2 < np.where(stereo, CHI2_STEREO, CHI2_MONO))
+            inlier = front & (chi2 < bound)
     except (RuntimeError, np.linalg.LinAlgError):
         # An indeterminate system (a point seen once, without depth): keep the input unchanged.
         return BAResult({k: T for k, T in pb.poses.items() if k not in pb.fixed}, pb.points.copy(),
@@ -396,10 +396,11 @@ class _SchurLM:
                     dc = -_cho_solve(S, g)
                     dcs = np.zeros((C + 1, 6))
                     dcs[:C] = dc.reshape(C, 6)
-                    dco = dcs[cam].T  # (6, n)
+                    dc_obs = dcs[cam]  # (n, 6)
+                    dco = dc_obs.T
                     hd = np.zeros((P, 3))
                     if n:
-                        hd[p_keys] = np.add.reduceat(np.einsum("nij,ni->nj", Hcp, dcs[cam]), p_starts, axis=0)
+                        hd[p_keys] = np.add.reduceat(np.einsum("nij,ni->nj", Hcp, dc_obs), p_starts, axis=0)
                     dX = np.einsum("pji,pj->pi", Minv, np.einsum("pij,pj->pi", Minv, -bp - hd))
                     if not (np.isfinite(dc).all() and np.isfinite(dX).all()):
                         raise np.linalg.LinAlgError("a non-finite step")
