@@ -359,6 +359,7 @@ class Pipeline:
                         result.timings_ms["depth"] = t_depth  # computed ahead, in the prefetch thread
                     t_out = time.perf_counter()
                     lock.__enter__()
+                    self.system.frontend.follow_reference(result)
                     self.backend.add_frame(result)
                     kfs = self.system.keyframes
                     self.trajectory.append((i, result.timestamp_s, result.T_world_cam))

@@ -127,6 +127,8 @@ class FrameResult:
     """Monocular initialisation on this frame: the frame index of the reference frame, which became
     the keyframe ``keyframe_id - 1`` now (its listeners have not seen it yet)."""
     timings_ms: dict[str, float] = field(default_factory=dict)
+    T_world_ref: np.ndarray | None = None
+    """The newest keyframe's pose when this frame was tracked (``Frontend.follow_reference``)."""
 
     @property
     def is_keyframe(self) -> bool:
@@ -211,6 +213,9 @@ class Frontend:
         """The depth map the frame's depth function gave (None: not called; the frame needed none)."""
         self.before_map_access: Callable[[], None] | None = None
         """Concurrent mode: called after feature extraction, before the map is read (waits for local mapping)."""
+        self.before_keyframe: Callable[[], bool] | None = None
+        """Concurrent mode: called with the map lock held before a keyframe is inserted (waits, the lock
+        released, for the local BA still running on the previous keyframe; ``slam.track_during_ba``)."""
         self._reloc_prev: dict[int, int] = {}
 
     # ----------------------------------------------------------------- per frame
@@ -247,7 +252,21 @@ class Frontend:
             self.before_map_access()
             timings["wait_mapping"] = _ms(t0)
         with self.lock:
-            return self._track(index, timestamp_s, rgb, feats, timings)
+            result = self._track(index, timestamp_s, rgb, feats, timings)
+            if self.keyframes:
+                result.T_world_ref = self.keyframes[-1].T_world_cam.copy()
+            return result
+
+    def follow_reference(self, result: FrameResult) -> None:
+        """With the map lock held again after ``track``: a frame tracked against a keyframe that
+        local BA (or a correction) moved since ``track`` let the lock go follows it, as the tracker's
+        own last pose did (``map_keyframe``); its pose then goes to the results in the map's frame."""
+        ref, result.T_world_ref = result.T_world_ref, None
+        if ref is None or result.keyframe_id is not None or not self.keyframes:
+            return
+        T_now = self.keyframes[-1].T_world_cam
+        if not np.array_equal(T_now, ref):
+            result.T_world_cam = T_now @ inv_se3(ref) @ result.T_world_cam
 
     def _track(self, index: int, timestamp_s: float, rgb: np.ndarray, feats: Features, timings: dict) -> FrameResult:
         if self._initializing:
@@ -311,6 +330,20 @@ class Frontend:
         if self.localize_only:
             self._follow_reference(matches.pt)
         elif self._need_keyframe(T_world_cam, len(matches)):
+            if self.before_keyframe is not None:
+                t1 = time.perf_counter()
+                waited = self.before_keyframe()
+                timings["wait_ba"] = _ms(t1)
+                if waited:
+                    # The BA that just landed moved the map: the keyframe is tracked again on it, from
+                    # the pose that followed the newest keyframe (map_keyframe), before points are made.
+                    res = self._second_pass(feats, self._local_point_ids(), inv_se3(self._T_last), timings, count=False)
+                    if res is not None:
+                        T_world_cam, matches, frame.n_matches = res
+                        frame.n_inliers = len(matches)
+                        frame.tracked = np.zeros(len(feats), bool)
+                        frame.tracked[matches.kp] = True
+                    T_world_cam = frame.T_world_cam = self._T_last = res[0] if res is not None else self._T_last
             self._lazy_depth(feats, timings)
             frame.keyframe_id = self._insert_keyframe(index, timestamp_s, rgb, feats, T_world_cam, matches)
         timings["mapping"] = _ms(t0)
@@ -358,8 +391,9 @@ class Frontend:
         return self._second_pass(feats, local, T_cw, timings, min_inliers)
 
     def _second_pass(self, feats: Features, local: np.ndarray, T_cw: np.ndarray, timings: dict,
-                     min_inliers: int | None = None) -> tuple[np.ndarray, _Matches, int] | None:
-        """More matches with a tight radius around the projections under ``T_cw``, then refinement."""
+                     min_inliers: int | None = None, count: bool = True) -> tuple[np.ndarray, _Matches, int] | None:
+        """More matches with a tight radius around the projections under ``T_cw``, then refinement
+        (``count``: the frame's matches count in the points' visible / found statistics)."""
         cfg = self.cfg
         t0 = time.perf_counter()
         matches, visible = self._match_by_projection(feats, local, inv_se3(T_cw), cfg.refine_radius_px)
@@ -371,8 +405,9 @@ class Frontend:
         matches = _Matches(matches.kp[keep], matches.pt[keep])
         if len(matches) < (min_inliers or cfg.min_inliers):
             return None
-        self.map.n_visible[visible] += 1
-        self.map.n_found[matches.pt] += 1
+        if count:
+            self.map.n_visible[visible] += 1
+            self.map.n_found[matches.pt] += 1
         return inv_se3(T_cw), matches, n_matches
 
     def _refine_robust(self, T_cw: np.ndarray, pt: np.ndarray, feats: Features, kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

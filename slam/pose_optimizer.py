@@ -60,27 +60,37 @@ def refine_pose(T_cam_world: np.ndarray, xyz_world: np.ndarray, uv: np.ndarray, 
     T = T_cam_world.copy()
     inv_s2_all = np.broadcast_to(1.0 / np.asarray(sigma_px, np.float64) ** 2, (n,))
     for r in range(rounds):
+        # This round's inliers, gathered once.
+        idx = np.flatnonzero(inlier)
+        xyz_r, um_r, vm_r, st_r, ur_r, is_r = (a[idx] for a in (xyz_world, uv[:, 0], uv[:, 1], stereo, ur_meas, inv_s2_all))
+        delta_r = np.where(st_r, np.sqrt(_CHI2_STEREO), np.sqrt(_CHI2_MONO))
         for _ in range(iters):
-            p = transform(T, xyz_world)
-            z = p[:, 2]
-            ok = inlier & (z > 1e-3)
-            if ok.sum() < 4:
-                return T, inlier & (z > 1e-3)
-            p, zs, inv_s2 = p[ok], z[ok], inv_s2_all[ok]
+            p = transform(T, xyz_r)
+            zs = p[:, 2]
+            ok = zs > 1e-3
+            if np.count_nonzero(ok) < 4:
+                return T, inlier & (transform(T, xyz_world)[:, 2] > 1e-3)
+            um, vm, st, ur, inv_s2, delta = um_r, vm_r, st_r, ur_r, is_r, delta_r
+            if not ok.all():
+                p, zs, um, vm, st, ur, inv_s2, delta = (a[ok] for a in (p, zs, um, vm, st, ur, inv_s2, delta))
             iz, iz2 = 1.0 / zs, 1.0 / zs ** 2
             u = fx * p[:, 0] * iz + cx
             v = fy * p[:, 1] * iz + cy
-            e = np.stack([u - uv[ok, 0], v - uv[ok, 1], np.where(stereo[ok], u - bf * iz - ur_meas[ok], 0.0)], 1)
+            e = np.stack([u - um, v - vm, np.where(st, u - bf * iz - ur, 0.0)], 1)
             Jp = np.zeros((len(p), 3, 3))
             Jp[:, 0, 0], Jp[:, 0, 2] = fx * iz, -fx * p[:, 0] * iz2
             Jp[:, 1, 1], Jp[:, 1, 2] = fy * iz, -fy * p[:, 1] * iz2
             Jp[:, 2] = Jp[:, 0]
             Jp[:, 2, 2] += bf * iz2
-            Jp[~stereo[ok], 2] = 0.0
-            J = Jp @ np.concatenate([np.broadcast_to(np.eye(3), (len(p), 3, 3)), -_skew(p)], axis=2)
+            Jp[~st, 2] = 0.0
+            # d(p) / d(xi) = [I | -[p]x] (left perturbation), built in place; one batched product.
+            M = np.zeros((len(p), 3, 6))
+            M[:, 0, 0] = M[:, 1, 1] = M[:, 2, 2] = 1.0
+            M[:, 0, 4], M[:, 0, 5], M[:, 1, 3] = p[:, 2], -p[:, 1], -p[:, 2]
+            M[:, 1, 5], M[:, 2, 3], M[:, 2, 4] = p[:, 0], p[:, 1], -p[:, 0]
+            J = Jp @ M
             # Huber weight on the whitened residual norm (ORB-SLAM2: delta = sqrt(chi2 threshold)).
             chi2 = np.sum(e ** 2, 1) * inv_s2
-            delta = np.where(stereo[ok], np.sqrt(_CHI2_STEREO), np.sqrt(_CHI2_MONO))
             rn = np.sqrt(chi2)
             w = np.where(rn <= delta, 1.0, delta / np.maximum(rn, 1e-12)) * inv_s2
             Jf = J.reshape(-1, 6)

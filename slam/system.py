@@ -49,6 +49,14 @@ class SlamConfig(BaseModel):
     deterministic. ``semslam run`` defaults to True."""
     queue_keyframes: int = Field(2, ge=1)
     """Concurrent mode: keyframes queued for each worker before its feeder waits (back-pressure)."""
+    track_during_ba: bool | None = None
+    """Concurrent mode: a keyframe counts as mapped for ``max_unmapped_keyframes`` once its points are
+    made and fused, before its local BA. The tracker goes on while the child process solves; a new
+    keyframe waits for that BA and is tracked again on the map it moved (ORB-SLAM's tracking runs
+    beside local BA too). None: on for learned depth only. KITTI 07 with the shipped net, starts 0-4:
+    7.7-8.0 fps against 5.8-6.2, ATE Sim(3) median 0.159 against 0.164 m (``--sync``), SE(3) median
+    0.48 against 0.18 m (the scale 1.005-1.025 against 0.999-1.016). Monocular: 0.430 against 0.364 m,
+    so off."""
     max_unmapped_keyframes: int | None = Field(None, ge=0)
     """Concurrent mode: keyframes that may still wait for local mapping when the next frame is
     tracked. None: 0 for learned depth and monocular, else ``queue_keyframes`` (metric depth makes
@@ -92,6 +100,10 @@ class SlamSystem:
         self.listener_worker: KeyframeWorker | None = None
         """Concurrent mode: the thread of the keyframe listeners (semantic map; pose graph and loop closing)."""
         self._ba_process: BundleAdjustProcess | None = None
+        self._mapping_kf: int | None = None
+        """Concurrent mode: the keyframe local mapping is working on."""
+        self.track_during_ba = False
+        """Concurrent mode: the tracker goes on during local BA (``SlamConfig.track_during_ba``)."""
         self.worker_ms: dict[str, float] = {}
         """Concurrent mode: ms spent per keyframe step on the worker threads, summed."""
         self.max_unmapped = 0
@@ -104,6 +116,9 @@ class SlamSystem:
             lag = cfg.max_unmapped_keyframes
             self.max_unmapped = lag if lag is not None else (0 if cfg.depth.source in ("net", "mono") else cfg.queue_keyframes)
             self.frontend.before_map_access = self._wait_for_mapping
+            self.track_during_ba = cfg.track_during_ba if cfg.track_during_ba is not None else cfg.depth.source == "net"
+            if self.track_during_ba:
+                self.frontend.before_keyframe = self._wait_for_ba
             if cfg.frontend.mapping.ba.enabled:
                 self._ba_process = BundleAdjustProcess()
                 self.frontend.mapper.solve = self._solve_released
@@ -169,8 +184,10 @@ class SlamSystem:
             fe = self.frontend
             if kf.id in fe.pending_mapping:
                 t1 = time.perf_counter()
+                self._mapping_kf = kf.id
                 fe.map_keyframe(kf.id, frame.rgb)
-                fe.pending_mapping.remove(kf.id)
+                if kf.id in fe.pending_mapping:
+                    fe.pending_mapping.remove(kf.id)
                 _add(self.worker_ms, "mapping", t1)
         self.listener_worker.submit(self._listener_task, kf, frame, depth_m)
 
@@ -197,8 +214,23 @@ class SlamSystem:
         w.raise_error()
         _add(self.worker_ms, "tracker_waited_for_mapping", t1)
 
+    def _wait_for_ba(self) -> bool:
+        """Before a keyframe is inserted: the previous keyframe's mapping (its BA) finishes first, the
+        map lock released. True if it had to wait (the map may have moved)."""
+        w = self.worker
+        if w.pending == 0:
+            return False
+        with self.lock.released():
+            while w.pending > 0:
+                w.raise_error()
+                time.sleep(0.0005)
+        w.raise_error()
+        return True
+
     def _solve_released(self, *args):
         """Local BA in the child process, the map lock released meanwhile (tracking goes on)."""
+        if self.track_during_ba and self._mapping_kf in self.frontend.pending_mapping:
+            self.frontend.pending_mapping.remove(self._mapping_kf)
         with self.lock.released():
             t1 = time.perf_counter()
             res = self._ba_process.solve(*args)
@@ -239,6 +271,7 @@ class SlamSystem:
         m, li = self.worker.stats(), self.listener_worker.stats()
         return {"mode": "concurrent", "submitted": m["submitted"], "done": min(m["done"], li["done"]),
                 "dropped": m["dropped"] + li["dropped"], "max_unmapped_keyframes": self.max_unmapped,
+                "track_during_ba": self.track_during_ba,
                 "keyframes_deferred": self.frontend.n_keyframes_deferred,
                 "local_mapping": m, "listeners": li, "map_lock_wait_ms": round(self.lock.wait_ms, 1),
                 "worker_ms": {k: round(v, 1) for k, v in self.worker_ms.items()}}

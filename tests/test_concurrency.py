@@ -45,10 +45,13 @@ def test_sync_runs_are_identical(tmp_path):
     assert m0["concurrency"] == {"mode": "sync"}
 
 
-def test_concurrent_run_maps_and_dispatches_every_keyframe(tmp_path):
+@pytest.mark.parametrize("track_during_ba", [False, True])
+def test_concurrent_run_maps_and_dispatches_every_keyframe(tmp_path, track_during_ba):
     """Every keyframe goes through local mapping and every listener once, none dropped; the
-    trajectory is as good as the sync run's (same frames)."""
+    trajectory is as good as the sync run's (same frames). ``track_during_ba``: the tracker goes on
+    during each keyframe's BA and a new keyframe waits for it."""
     cfg = _cfg(tmp_path / "c", True)
+    cfg = cfg.model_copy(update={"slam": cfg.slam.model_copy(update={"track_during_ba": track_during_ba})})
     p = Pipeline(cfg)
     seen = []
     p.system.add_keyframe_listener(lambda kf, frame, depth: seen.append(kf.id))
