@@ -214,7 +214,7 @@ class Pipeline:
         encoder = build_place_encoder(cfg)
         places = None if encoder is None else PlaceMemory(encoder)
         self.backend = Backend(bcfg, self.system.frontend, places, on_record=self._on_loop)
-        self.system.add_keyframe_listener(self.backend.on_keyframe)
+        self.system.add_keyframe_listener(self.backend.on_keyframe, prepare=self.backend.prepare)
         fe = self.system.frontend
         fe.relocalizer = Relocalizer(cfg.slam.relocalization, self.dataset.camera, fe.keyframes, fe.map, places)
         self.loaded_map = self._load_map()

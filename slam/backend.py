@@ -3,7 +3,7 @@
 Wiring (``app`` does this)::
 
     backend = Backend(BackendConfig(), system.frontend, encoder, on_record=results.append_loop)
-    system.add_keyframe_listener(backend.on_keyframe)
+    system.add_keyframe_listener(backend.on_keyframe, prepare=backend.prepare)  # the place descriptor lock-free
     for frame in dataset:
         result, depth = system.process(frame)
         backend.add_frame(result)              # for the corrected per-frame trajectory
@@ -78,11 +78,15 @@ class Backend:
         return self.loop_closer.loop_records
 
     # ------------------------------------------------------------- events
-    def on_keyframe(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray) -> None:
+    def prepare(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray | None) -> np.ndarray | None:
+        """The keyframe listener's part without the map lock: the place descriptor of its image."""
+        return self.loop_closer.encode(frame.rgb)
+
+    def on_keyframe(self, kf: Keyframe, frame: Frame, depth_m: np.ndarray, desc: np.ndarray | None = None) -> None:
         """Keyframe listener: odometry factor, then loop proposals for this keyframe.
 
         depth_m: (H, W) float32 metres as the depth source gave it (the frontend's ``depth_scale``
-        is applied here for the ICP clouds).
+        is applied here for the ICP clouds); desc: ``prepare``'s place descriptor (None: computed here).
         """
         T = kf.T_world_cam
         self._tracked[kf.id] = T.copy()
@@ -105,7 +109,7 @@ class Backend:
         depth = None
         if self.cfg.loop_closing.icp_refine and depth_m is not None:
             depth = depth_m * np.float32(self.frontend.depth_scale)
-        for cand in self.loop_closer.process(kf, frame.rgb, self.frontend.keyframes, depth):
+        for cand in self.loop_closer.process(kf, frame.rgb, self.frontend.keyframes, depth, desc):
             self.close_loop(cand)
 
     def on_poses_refined(self, T_world_kf: dict[int, np.ndarray]) -> None:

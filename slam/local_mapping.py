@@ -397,23 +397,30 @@ class LocalMapper:
         pi, ki, s = pi[near], ki[near], s[near]
         dist = hamming(mp.desc[ids[pi]], f.desc[ki])
         pi, ki = select_matches(pi, ki, dist, self.cfg.max_hamming, 1.0)
-        n = 0
-        for p, k in zip(ids[pi].tolist(), ki.tolist()):
-            if not mp.alive[p] or kf.id in mp.obs[p]:
-                continue
-            q = int(kf.point_ids[k])
-            if q >= 0 and mp.alive[q]:
-                keep, drop = (p, q) if len(mp.obs[p]) >= len(mp.obs[q]) else (q, p)
-                changed.update(mp.obs[drop].keys())
-                mp.replace(drop, keep, self.keyframes)
-                touched.add(keep)
-            else:
-                kf.point_ids[k] = p
-                mp.obs[p][kf.id] = k
-                touched.add(p)
-            changed.add(kf.id)
-            n += 1
-        return n
+        # The matches are one-to-one, their points p are not kf's and their keypoints' points q are,
+        # so no merge or new observation changes another match's case: each is decided up front.
+        obs = mp.obs
+        pp, kk = ids[pi], ki
+        ok = mp.alive[pp] & ~np.fromiter((kf.id in obs[p] for p in pp.tolist()), bool, len(pp))
+        pp, kk = pp[ok], kk[ok]
+        if len(pp) == 0:
+            return 0
+        qq = kf.point_ids[kk]
+        merge = (qq >= 0) & mp.alive[np.maximum(qq, 0)]
+        # A keypoint without a live point observes p.
+        p_add, k_add = pp[~merge], kk[~merge]
+        kf.point_ids[k_add] = p_add
+        for p, k in zip(p_add.tolist(), k_add.tolist()):
+            obs[p][kf.id] = k
+        touched.update(p_add.tolist())
+        # Two points for one keypoint: the one with fewer observations is fused into the other.
+        for p, q in zip(pp[merge].tolist(), qq[merge].tolist()):
+            keep, drop = (p, q) if len(obs[p]) >= len(obs[q]) else (q, p)
+            changed.update(obs[drop].keys())
+            mp.replace(drop, keep, self.keyframes)
+            touched.add(keep)
+        changed.add(kf.id)
+        return len(pp)
 
     # ------------------------------------------------------------- bundle adjustment
     def _local_ba(self, kf: Keyframe, st: dict, iterations: int | None = None) -> dict[int, np.ndarray]:

@@ -231,13 +231,19 @@ class LoopCloser:
         loop closing computes its Sim(3) on map points the same way). None: measured depth only."""
 
     # ------------------------------------------------------------- per keyframe
+    def encode(self, rgb: np.ndarray) -> np.ndarray | None:
+        """The place descriptor of a keyframe's image (None without an encoder). It reads no map, so the
+        concurrent system computes it before taking the map lock (``Backend.prepare``)."""
+        return None if self.encoder is None else self.encoder.encode(rgb)
+
     def process(self, kf: Keyframe, rgb: np.ndarray, keyframes: list[Keyframe],
-                depth_m: np.ndarray | None = None) -> list[LoopCandidate]:
+                depth_m: np.ndarray | None = None, desc: np.ndarray | None = None) -> list[LoopCandidate]:
         """Query, filter, check consistency and verify loops for a new keyframe.
 
         kf: the new keyframe; rgb: (H, W, 3) uint8 its image; keyframes: all keyframes by id
         (``keyframes[i].id == i``); depth_m: (H, W) float32 metres in the keyframe's coordinates
-        (needed only for ICP refinement). Returns the verified loops (at most one per keyframe).
+        (needed only for ICP refinement); desc: ``encode(rgb)`` if computed already. Returns the
+        verified loops (at most one per keyframe).
         """
         cfg = self.cfg
         self.remember(kf)
@@ -245,7 +251,8 @@ class LoopCloser:
             self._clouds[kf.id] = depth_cloud(depth_m, self.K, cfg.icp_stride_px, cfg.icp_voxel_m, cfg.icp_max_depth_m)
         if self.encoder is None:
             return []
-        desc = self.encoder.encode(rgb)
+        if desc is None:
+            desc = self.encoder.encode(rgb)
         ids, scores = self.encoder.query(desc)
         self.encoder.add(kf.id, desc)
         ids, scores = np.asarray(ids, np.int64), np.asarray(scores, np.float64)

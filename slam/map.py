@@ -9,6 +9,7 @@ none). The two views are kept consistent by ``add_observation`` / ``erase_observ
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import chain
 
 import numpy as np
 
@@ -139,20 +140,29 @@ class MapPoints:
         """Recompute the representative descriptor and the mean viewing direction of points ``ids``
         from their (up to ``max_obs`` latest) observations (ORB-SLAM's ComputeDistinctiveDescriptors
         and UpdateNormalAndDepth), vectorised over points."""
-        ids = np.asarray([p for p in np.unique(ids).tolist() if self.alive[p] and self.obs[p]], np.int64)
+        ids = np.unique(ids)
+        ids = ids[self.alive[ids]]
+        obs = self.obs
+        n_obs = np.fromiter((len(obs[p]) for p in ids.tolist()), np.int64, len(ids))
+        ids, n_obs = ids[n_obs > 0], n_obs[n_obs > 0]
         if len(ids) == 0:
             return
         D = np.zeros((len(ids), max_obs, 32), np.uint8)
         C = np.zeros((len(ids), max_obs, 3))
         valid = np.zeros((len(ids), max_obs), bool)
-        rows, slots, kf_of, kp_of = [], [], [], []
-        for i, p in enumerate(ids.tolist()):
-            for j, (kf_id, k) in enumerate(sorted(self.obs[p].items())[-max_obs:]):
-                rows.append(i)
-                slots.append(j)
-                kf_of.append(kf_id)
-                kp_of.append(k)
-        rows, slots, kf_of, kp_of = (np.asarray(a, np.int64) for a in (rows, slots, kf_of, kp_of))
+        # Every observation (point row, keyframe, keypoint) flat; per point its latest max_obs by
+        # keyframe id, in ascending order (slots 0..).
+        m = int(n_obs.sum())
+        kf_all = np.fromiter(chain.from_iterable(obs[p].keys() for p in ids.tolist()), np.int64, m)
+        kp_all = np.fromiter(chain.from_iterable(obs[p].values() for p in ids.tolist()), np.int64, m)
+        row_all = np.repeat(np.arange(len(ids)), n_obs)
+        order = np.lexsort((kf_all, row_all))
+        kf_all, kp_all = kf_all[order], kp_all[order]
+        ends = np.cumsum(n_obs)
+        from_end = np.repeat(ends, n_obs) - np.arange(m)  # 1 for a point's last observation
+        keep = from_end <= max_obs
+        rows, kf_of, kp_of = row_all[keep], kf_all[keep], kp_all[keep]
+        slots = np.minimum(n_obs, max_obs)[rows] - from_end[keep]
         # Gathered one keyframe at a time: a few dozen array copies instead of one per observation.
         order = np.argsort(kf_of, kind="stable")
         starts = np.flatnonzero(np.r_[True, kf_of[order][1:] != kf_of[order][:-1]])

@@ -49,14 +49,15 @@ class SlamConfig(BaseModel):
     deterministic. ``semslam run`` defaults to True."""
     queue_keyframes: int = Field(2, ge=1)
     """Concurrent mode: keyframes queued for each worker before its feeder waits (back-pressure)."""
-    track_during_ba: bool | None = None
+    track_during_ba: bool = False
     """Concurrent mode: a keyframe counts as mapped for ``max_unmapped_keyframes`` once its points are
     made and fused, before its local BA. The tracker goes on while the child process solves; a new
     keyframe waits for that BA and is tracked again on the map it moved (ORB-SLAM's tracking runs
-    beside local BA too). None: on for learned depth only. KITTI 07 with the shipped net, starts 0-4:
-    7.7-8.0 fps against 5.8-6.2, ATE Sim(3) median 0.159 against 0.164 m (``--sync``), SE(3) median
-    0.48 against 0.18 m (the scale 1.005-1.025 against 0.999-1.016). Monocular: 0.430 against 0.364 m,
-    so off."""
+    beside local BA too). KITTI 07 with the shipped net, starts 0-4, alternating with the default on
+    one host: 7.7-9.1 fps against 5.8-6.2 and ATE Sim(3) median 0.156-0.166 m against 0.164 m, but the
+    map's scale runs 1.5-2 % long (Sim(3) scale 1.01-1.035 against 0.996-1.016) and ATE SE(3) gets
+    2-4 times worse (median 0.48-0.64 against 0.18 m); monocular: Sim(3) 0.430 against 0.364 m. Off
+    by default for metric accuracy; the fast option for learned depth."""
     max_unmapped_keyframes: int | None = Field(None, ge=0)
     """Concurrent mode: keyframes that may still wait for local mapping when the next frame is
     tracked. None: 0 for learned depth and monocular, else ``queue_keyframes`` (metric depth makes
@@ -116,7 +117,7 @@ class SlamSystem:
             lag = cfg.max_unmapped_keyframes
             self.max_unmapped = lag if lag is not None else (0 if cfg.depth.source in ("net", "mono") else cfg.queue_keyframes)
             self.frontend.before_map_access = self._wait_for_mapping
-            self.track_during_ba = cfg.track_during_ba if cfg.track_during_ba is not None else cfg.depth.source == "net"
+            self.track_during_ba = cfg.track_during_ba
             if self.track_during_ba:
                 self.frontend.before_keyframe = self._wait_for_ba
             if cfg.frontend.mapping.ba.enabled:
