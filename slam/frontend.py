@@ -174,6 +174,8 @@ class Frontend:
         self._velocity_known = False
         self._lost_count = 0
         self._ref_tracked: int | None = None
+        self._ref_recount: tuple[Features, np.ndarray, np.ndarray] | None = None
+        """``track_during_ba``: the reference frame's features, pose and its keyframe's pose, to count again after the BA."""
         self._frames_since_kf = 0
         self.depth_scale = 1.0
         """Factor on every incoming depth map: a Sim(3) back end sets it when it rescales the map."""
@@ -324,9 +326,15 @@ class Frontend:
 
         t0 = time.perf_counter()
         self._frames_since_kf += 1
+        if self._ref_recount is not None and not self.mapping_busy():
+            self._recount_reference()
         if self._ref_tracked is None:
             # Reference for the keyframe decision: what the first frame after a keyframe tracks.
             self._ref_tracked = len(matches)
+            if self.before_keyframe is not None and self.mapping_busy():
+                # Tracked beside the keyframe's BA (``slam.track_during_ba``): counted again on the
+                # refined map once the BA lands, as a sequential run would have counted it.
+                self._ref_recount = (feats, T_world_cam, self.keyframes[-1].T_world_cam.copy())
         if self.localize_only:
             self._follow_reference(matches.pt)
         elif self._need_keyframe(T_world_cam, len(matches)):
@@ -389,6 +397,17 @@ class Frontend:
         timings["refine"] = _ms(t0)
 
         return self._second_pass(feats, local, T_cw, timings, min_inliers)
+
+    def _recount_reference(self) -> None:
+        """The keyframe decision's reference count (``_ref_tracked``) of a frame tracked beside a BA,
+        again on the map the BA left: its pose follows the keyframe, then the tight second pass."""
+        feats, T, T_ref = self._ref_recount
+        self._ref_recount = None
+        if len(self.keyframes) and self._ref_tracked is not None:
+            T = self.keyframes[-1].T_world_cam @ inv_se3(T_ref) @ T
+            res = self._second_pass(feats, self._local_point_ids(), inv_se3(T), {"matching": 0.0, "refine": 0.0}, count=False)
+            if res is not None:
+                self._ref_tracked = len(res[1])
 
     def _second_pass(self, feats: Features, local: np.ndarray, T_cw: np.ndarray, timings: dict,
                      min_inliers: int | None = None, count: bool = True) -> tuple[np.ndarray, _Matches, int] | None:
@@ -689,7 +708,7 @@ class Frontend:
         if self.relocalized_into is not None:
             self._reloc_prev[kf_id], self.relocalized_into = self.relocalized_into, None
         self.ref_kf_id = kf_id
-        self._ref_tracked = None
+        self._ref_tracked, self._ref_recount = None, None
         self._frames_since_kf = 0
         if self.defer_mapping and defer:
             self.pending_mapping.append(kf_id)

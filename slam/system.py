@@ -52,12 +52,13 @@ class SlamConfig(BaseModel):
     track_during_ba: bool = False
     """Concurrent mode: a keyframe counts as mapped for ``max_unmapped_keyframes`` once its points are
     made and fused, before its local BA. The tracker goes on while the child process solves; a new
-    keyframe waits for that BA and is tracked again on the map it moved (ORB-SLAM's tracking runs
-    beside local BA too). KITTI 07 with the shipped net, starts 0-4, alternating with the default on
-    one host: 7.7-9.1 fps against 5.8-6.2 and ATE Sim(3) median 0.156-0.166 m against 0.164 m, but the
-    map's scale runs 1.5-2 % long (Sim(3) scale 1.01-1.035 against 0.996-1.016) and ATE SE(3) gets
-    2-4 times worse (median 0.48-0.64 against 0.18 m); monocular: Sim(3) 0.430 against 0.364 m. Off
-    by default for metric accuracy; the fast option for learned depth."""
+    keyframe waits for that BA and is tracked again on the map it moved, and the keyframe decision's
+    reference count of a frame tracked beside the BA is counted again on the refined map (ORB-SLAM's
+    tracking runs beside local BA too). KITTI 07 with the shipped net, starts 0-4, alternating with the
+    default on one host: +34 % fps (6.5 against 4.8), ATE Sim(3) median 0.161 against 0.164 m
+    (``--sync``), but the map runs up to 2.5 % long (Sim(3) scale 0.999-1.025 against 0.996-1.016)
+    and ATE SE(3) gets worse (median 0.33 against 0.18 m); monocular: Sim(3) 0.430 against 0.364 m.
+    Off by default for metric accuracy; the fast option for learned depth."""
     max_unmapped_keyframes: int | None = Field(None, ge=0)
     """Concurrent mode: keyframes that may still wait for local mapping when the next frame is
     tracked. None: 0 for learned depth and monocular, else ``queue_keyframes`` (metric depth makes
