@@ -327,7 +327,7 @@ class Frontend:
         t0 = time.perf_counter()
         self._frames_since_kf += 1
         if self._ref_recount is not None and not self.mapping_busy():
-            self._recount_reference()
+            self._recount_reference(timings)
         if self._ref_tracked is None:
             # Reference for the keyframe decision: what the first frame after a keyframe tracks.
             self._ref_tracked = len(matches)
@@ -345,13 +345,13 @@ class Frontend:
                 if waited:
                     # The BA that just landed moved the map: the keyframe is tracked again on it, from
                     # the pose that followed the newest keyframe (map_keyframe), before points are made.
-                    res = self._second_pass(feats, self._local_point_ids(), inv_se3(self._T_last), timings, count=False)
+                    res = self._track_again(feats, self._T_last, timings)
                     if res is not None:
-                        T_world_cam, matches, frame.n_matches = res
+                        self._T_last, matches, frame.n_matches = res
                         frame.n_inliers = len(matches)
                         frame.tracked = np.zeros(len(feats), bool)
                         frame.tracked[matches.kp] = True
-                    T_world_cam = frame.T_world_cam = self._T_last = res[0] if res is not None else self._T_last
+                    T_world_cam = frame.T_world_cam = self._T_last
             self._lazy_depth(feats, timings)
             frame.keyframe_id = self._insert_keyframe(index, timestamp_s, rgb, feats, T_world_cam, matches)
         timings["mapping"] = _ms(t0)
@@ -398,14 +398,21 @@ class Frontend:
 
         return self._second_pass(feats, local, T_cw, timings, min_inliers)
 
-    def _recount_reference(self) -> None:
+    def _track_again(self, feats: Features, T_world_cam: np.ndarray, timings: dict) -> tuple[np.ndarray, _Matches, int] | None:
+        """``track_during_ba``: a frame tracked before a BA moved the map, matched and refined again
+        on the moved map from ``T_world_cam`` (the tight second pass; not counted twice in the
+        points' statistics)."""
+        timings.setdefault("matching", 0.0)
+        timings.setdefault("refine", 0.0)
+        return self._second_pass(feats, self._local_point_ids(), inv_se3(T_world_cam), timings, count=False)
+
+    def _recount_reference(self, timings: dict) -> None:
         """The keyframe decision's reference count (``_ref_tracked``) of a frame tracked beside a BA,
-        again on the map the BA left: its pose follows the keyframe, then the tight second pass."""
+        again on the map the BA left, its pose following the keyframe's."""
         feats, T, T_ref = self._ref_recount
         self._ref_recount = None
-        if len(self.keyframes) and self._ref_tracked is not None:
-            T = self.keyframes[-1].T_world_cam @ inv_se3(T_ref) @ T
-            res = self._second_pass(feats, self._local_point_ids(), inv_se3(T), {"matching": 0.0, "refine": 0.0}, count=False)
+        if self.keyframes and self._ref_tracked is not None:
+            res = self._track_again(feats, self.keyframes[-1].T_world_cam @ inv_se3(T_ref) @ T, timings)
             if res is not None:
                 self._ref_tracked = len(res[1])
 

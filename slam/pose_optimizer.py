@@ -16,16 +16,6 @@ from slam.geometry import transform
 _CHI2_MONO, _CHI2_STEREO = 5.991, 7.815
 
 
-def _skew(p: np.ndarray) -> np.ndarray:
-    """(N, 3) -> (N, 3, 3) cross-product matrices."""
-    z = np.zeros(len(p))
-    return np.stack([
-        np.stack([z, -p[:, 2], p[:, 1]], 1),
-        np.stack([p[:, 2], z, -p[:, 0]], 1),
-        np.stack([-p[:, 1], p[:, 0], z], 1),
-    ], 1)
-
-
 def _exp_se3(xi: np.ndarray) -> np.ndarray:
     """se(3) vector (rho, phi) -> 4x4 transform (first-order-exact translation via V matrix)."""
     rho, phi = xi[:3], xi[3:]
