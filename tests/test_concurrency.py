@@ -64,9 +64,12 @@ def test_concurrent_run_maps_and_dispatches_every_keyframe(tmp_path, track_durin
     assert p.semantic.summary()["keyframes"] == s.n_keyframes
     ate_c = s.metrics["trajectory"]["ate_se3"]["rmse"]
     ate_s = Pipeline(_cfg(tmp_path / "s", False)).run(progress=False).metrics["trajectory"]["ate_se3"]["rmse"]
-    # The option trades accuracy for speed, by an amount that depends on the machine's load (one loaded
-    # CI run gave 15 against 6 mm): its bound only catches a broken run.
-    bound = max(4.0 * ate_s, 0.04) if track_during_ba else max(1.5 * ate_s, 0.01)
+    # A concurrent run's keyframe decisions depend on timing (sensor depth: the tracker runs beside
+    # mapping), so its ATE is a distribution around the sync run's 6.1 mm: 4.4-8.3 mm over 70 runs here
+    # (idle, loaded, BA or tracker slowed at random), 11.1 mm once in CI. Its bound still fails a run
+    # whose local BA is lost (BA off: 16.3 mm, concurrent or sync). The option trades accuracy for
+    # speed, by a load-dependent amount (one loaded CI run gave 15 mm): its bound only catches a broken run.
+    bound = max(4.0 * ate_s, 0.04) if track_during_ba else 2.0 * ate_s
     assert ate_c < bound, (ate_c, ate_s)
 
 
