@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial import cKDTree
 
 from slam.types import Camera
 
@@ -141,6 +143,30 @@ def backproject(uv: np.ndarray, depth_m: np.ndarray, K: np.ndarray) -> np.ndarra
     x = (uv[:, 0] - K[0, 2]) / K[0, 0] * z
     y = (uv[:, 1] - K[1, 2]) / K[1, 1] * z
     return np.stack([x, y, z], axis=1)
+
+
+class KeypointTrees:
+    """KD-trees of keypoint sets (``Features.uv``) for radius searches, the last ``size`` kept.
+
+    Fusion projects the points of up to ten neighbours into each keyframe and tracking searches a
+    frame's keypoints twice, each search with a tree of the keypoints; built once instead, a third of
+    each search's time is gone. The tree is what ``cKDTree(feats.uv)`` builds, so the pairs found
+    are the same, in the same order.
+    """
+
+    def __init__(self, size: int):
+        self.size = size
+        self._trees: OrderedDict = OrderedDict()
+
+    def get(self, key, feats: Features) -> cKDTree:
+        """The tree of ``feats.uv``, ``key`` naming the set (a keyframe id); rebuilt if ``feats`` is another object."""
+        hit = self._trees.get(key)
+        if hit is None or hit[0] is not feats:
+            hit = self._trees[key] = (feats, cKDTree(feats.uv))
+        self._trees.move_to_end(key)
+        while len(self._trees) > self.size:
+            self._trees.popitem(last=False)
+        return hit[1]
 
 
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 
 from slam.concurrency import MapLock
 from slam.errors import DepthError
-from slam.features import (FeatureConfig, Features, OrbExtractor, backproject, depth_at_keypoints, extract_features, hamming,
+from slam.features import (FeatureConfig, Features, KeypointTrees, OrbExtractor, backproject, depth_at_keypoints, extract_features, hamming,
                            select_matches)
 from slam.initializer import InitializerConfig, TwoViewInitializer
 from slam.geometry import T_to_rvec_tvec, inv_se3, project, rotation_angle_deg, rvec_tvec_to_T, transform
@@ -167,6 +167,8 @@ class Frontend:
         self.keyframes: list[Keyframe] = []
         self.mapper = LocalMapper(cfg.mapping, camera, self.map, self.keyframes, cfg.features.scale_factor,
                                   depth_kind, cfg.depth_sigma_per_m2, cfg.virtual_baseline_m)
+        self._kp_tree = KeypointTrees(1)
+        """The current frame's keypoint tree (projection matching searches it twice a frame)."""
         self.pose_listeners: list[Callable[[dict[int, np.ndarray]], None]] = []
         """Called with {keyframe id: new T_world_cam} when local mapping moves keyframes (the back end follows)."""
         self._T_last: np.ndarray | None = None
@@ -475,7 +477,7 @@ class Frontend:
         point_ids, uv = point_ids[inside], uv[inside]
         if len(point_ids) == 0:
             return empty, point_ids
-        pairs = cKDTree(uv).sparse_distance_matrix(cKDTree(feats.uv), radius_px, output_type="ndarray")
+        pairs = cKDTree(uv).sparse_distance_matrix(self._kp_tree.get(0, feats), radius_px, output_type="ndarray")
         if len(pairs) == 0:
             return empty, point_ids
         pi, ki = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)

@@ -33,7 +33,7 @@ from scipy.spatial import cKDTree
 
 from slam.bundle_adjustment import CHI2_MONO, WIDE_WINDOW_KEYFRAMES, BAProblem, BundleAdjustmentConfig, bundle_adjust
 from slam.covisibility import CovisibilityGraph
-from slam.features import hamming, select_matches
+from slam.features import KeypointTrees, hamming, select_matches
 from slam.geometry import inv_se3, project, transform
 from slam.map import Keyframe, MapPoints
 from slam.types import Camera
@@ -151,6 +151,8 @@ class LocalMapper:
         self.ba_window = cfg.ba.window_keyframes or KIND_DEFAULTS[depth_kind].ba_window
         """Keyframes of the BA window (``BundleAdjustmentConfig.window_keyframes``; None picks by depth kind)."""
         self.covis = CovisibilityGraph()
+        self._kp_trees = KeypointTrees(64)
+        """Keypoint trees of the keyframes fusion searched last (a keyframe's window and neighbours)."""
         self._recent: list[tuple[int, int]] = []
         self.last_stats: dict = {}
         self.ba_ms: list[float] = []
@@ -359,9 +361,8 @@ class LocalMapper:
         changed = {kf.id}
         for j in neigh:
             n += self._fuse_into(self.keyframes[j], kf.point_ids[kf.point_ids >= 0], touched, changed)
-        theirs = np.unique(np.concatenate([self.keyframes[j].point_ids for j in neigh] + [np.zeros(0, np.int64)]))
-        theirs = theirs[theirs >= 0]
-        n += self._fuse_into(kf, theirs, touched, changed)
+        theirs = np.concatenate([self.keyframes[j].point_ids for j in neigh] + [np.zeros(0, np.int64)])
+        n += self._fuse_into(kf, theirs[theirs >= 0], touched, changed)
         for j in changed:
             self.covis.update(self.keyframes[j], mp)
         return n
@@ -369,9 +370,12 @@ class LocalMapper:
     def _fuse_into(self, kf: Keyframe, point_ids: np.ndarray, touched: set[int], changed: set[int]) -> int:
         """Project ``point_ids`` into ``kf``: merge with the keypoint's point or add an observation (ORB-SLAM's Fuse)."""
         mp, cam, sf = self.map, self.camera, self.scale_factor
-        ids = np.unique(point_ids)
-        ids = ids[mp.alive[ids]]
-        ids = ids[~np.isin(ids, kf.point_ids)]  # not observed by kf yet (kf.point_ids mirrors mp.obs)
+        # The live points of point_ids that kf does not observe yet (kf.point_ids mirrors mp.obs),
+        # sorted: set operations on a mask over the map, not sorts of the ids.
+        pick = np.zeros(len(mp), bool)
+        pick[point_ids] = True
+        pick[kf.point_ids[kf.point_ids >= 0]] = False
+        ids = np.flatnonzero(pick & mp.alive[:len(mp)])
         if len(ids) == 0:
             return 0
         T_cw = inv_se3(kf.T_world_cam)
@@ -387,7 +391,7 @@ class LocalMapper:
             return 0
         f = kf.features
         r = self.cfg.fuse_radius_px * sf ** (f.octave.max(initial=0))
-        pairs = cKDTree(uv).sparse_distance_matrix(cKDTree(f.uv), r, output_type="ndarray")
+        pairs = cKDTree(uv).sparse_distance_matrix(self._kp_trees.get(kf.id, f), r, output_type="ndarray")
         if len(pairs) == 0:
             return 0
         pi, ki = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)

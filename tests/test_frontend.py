@@ -91,3 +91,30 @@ def test_apply_correction_moves_keyframes_points_and_tracking(loop_run):
     fe.apply_correction({kf.id: D @ kf.T_world_cam})
     np.testing.assert_allclose(fe.map.xyz[sel], before + [0.5, 0, 0])
     np.testing.assert_allclose(fe._T_last[:3, 3], T_last[:3, 3] + [0.5, 0, 0])
+
+
+def test_keypoint_trees_reuse_rebuild_and_evict():
+    """A keypoint set's tree is built once and finds what a fresh ``cKDTree`` finds; another object
+    under the same key gets its own tree; the oldest key goes past ``size``."""
+    from scipy.spatial import cKDTree
+
+    from slam.features import Features, KeypointTrees
+
+    rng = np.random.default_rng(0)
+
+    def feats(n):
+        uv = rng.uniform(0, 300, (n, 2))
+        return Features(uv, uv.astype(np.float32), np.zeros(n, np.int32), np.zeros((n, 32), np.uint8),
+                        np.zeros(n, np.float32), np.full((n, 3), np.nan))
+
+    trees = KeypointTrees(2)
+    a, b, c = feats(50), feats(60), feats(70)
+    ta = trees.get(1, a)
+    assert trees.get(1, a) is ta and ta.n == 50
+    q = cKDTree(rng.uniform(0, 300, (40, 2)))
+    got, fresh = (q.sparse_distance_matrix(t, 30.0, output_type="ndarray") for t in (ta, cKDTree(a.uv)))
+    assert len(got) > 0 and np.array_equal(got, fresh)
+    assert trees.get(1, b).n == 60  # same key, another keypoint set
+    trees.get(2, a), trees.get(3, c)  # key 1 is now the oldest of three: evicted
+    assert trees.get(2, a) is not ta and trees.get(3, c).n == 70 and len(trees._trees) == 2
+    assert 1 not in trees._trees
