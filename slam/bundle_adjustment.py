@@ -122,12 +122,9 @@ class BAResult:
 def residual_chi2(poses: dict[int, np.ndarray], points: np.ndarray, pb: BAProblem, K: np.ndarray,
                   bf: float) -> tuple[np.ndarray, np.ndarray]:
     """Whitened squared error (O,) of every observation, and whether its point is in front (O,) bool."""
-    ids = np.unique(pb.obs_kf)
-    R = np.zeros((len(pb.obs_kf), 3, 3))
-    t = np.zeros((len(pb.obs_kf), 3))
-    for k in ids.tolist():
-        sel = pb.obs_kf == k
-        R[sel], t[sel] = poses[k][:3, :3], poses[k][:3, 3]
+    ids, kfi = np.unique(pb.obs_kf, return_inverse=True)
+    T = np.stack([poses[k] for k in ids.tolist()] + [np.eye(4)])
+    R, t = T[kfi.reshape(-1), :3, :3], T[kfi.reshape(-1), :3, 3]
     p = np.einsum("nji,nj->ni", R, points[pb.obs_pt] - t)
     z = p[:, 2]
     zs = np.where(np.abs(z) > 1e-9, z, 1e-9)
@@ -338,7 +335,7 @@ class _SchurLM:
         index_of = {k: i for i, k in enumerate(self.ids)}
 
         def evaluate(R, t, X):
-            Ro = np.moveaxis(R[kfi], 0, -1)  # (3, 3, n)
+            Ro = np.ascontiguousarray(np.moveaxis(R[kfi], 0, -1))  # (3, 3, n), contiguous for the products below
             pc = np.einsum("jin,jn->in", Ro, (X[pt] - t[kfi]).T)  # R^T (X - t)
             z = pc[2]
             iz = 1.0 / np.where(np.abs(z) > 1e-9, z, 1e-9)
