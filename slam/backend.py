@@ -61,6 +61,9 @@ class Backend:
         self.mode = cfg.pose_graph.mode
         self.loop_closer = LoopCloser(cfg.loop_closing, frontend.camera, encoder, self.mode, on_record)
         self.loop_closer.map_points = frontend.map
+        # On the listeners' thread the map lock is held; a loop candidate's verification reads no map
+        # and gives it up (17 ms a candidate on KITTI 07, most keyframes have one). In sync mode a no-op.
+        self.loop_closer.unlocked = lambda: self.frontend.lock.released()
         self.n_corrections = 0
         self.n_merges = 0
         # S_world_kf as the frontend holds each keyframe: its pose and the scale applied to its points.

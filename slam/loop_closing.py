@@ -26,8 +26,9 @@ from __future__ import annotations
 
 import logging
 import time
+from contextlib import nullcontext
 from dataclasses import dataclass, field
-from typing import Callable, Literal, Protocol, runtime_checkable
+from typing import Callable, ContextManager, Literal, Protocol, runtime_checkable
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -225,6 +226,9 @@ class LoopCloser:
         self._last_loop_kf = -10 ** 9
         self._clouds: dict[int, np.ndarray] = {}
         self._point_sets: dict[int, np.ndarray] = {}
+        self.unlocked: Callable[[], ContextManager] = nullcontext
+        """A context in which ``verify`` does its geometry (matching, RANSAC, refinement, ICP): the
+        concurrent back end gives the map lock up for it (``MapLock.released``); nothing by default."""
         self.map_points = None
         """The frontend's ``MapPoints``: keypoints without a measured depth take their map point's
         position for verification (monocular keyframes have no depth at all; ORB-SLAM's monocular
@@ -339,6 +343,14 @@ class LoopCloser:
         maps match-keyframe coordinates into the query's (scale 1 in se3 mode).
         """
         t0 = time.perf_counter()
+        xq, xm = self._keyframe_xyz(query), self._keyframe_xyz(match)
+        # The rest reads no map (the keyframes' features, these copies of their keypoints' 3D
+        # positions, the depth clouds): the concurrent back end lets the map lock go meanwhile.
+        with self.unlocked():
+            return self._verify_geometry(query, match, xq, xm, t0)
+
+    def _verify_geometry(self, query: Keyframe, match: Keyframe, xq: np.ndarray, xm: np.ndarray, t0: float) -> Verification:
+        """``verify`` from the keypoints' 3D positions xq (Nq, 3), xm (Nm, 3) in each keyframe's frame."""
         cfg, K, cam = self.cfg, self.K, self.camera
         fq, fm = query.features, match.features
         scale = 1.2
@@ -347,7 +359,6 @@ class LoopCloser:
             v.time_ms = (time.perf_counter() - t0) * 1000.0
             return v
 
-        xq, xm = self._keyframe_xyz(query), self._keyframe_xyz(match)
         iq, im = match_descriptors(fq.desc, fm.desc, cfg.match_ratio, cfg.max_hamming, cfg.matcher)
         usable = np.all(np.isfinite(xm[im]), axis=1)
         if self.mode == "sim3":

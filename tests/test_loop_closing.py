@@ -238,6 +238,25 @@ def test_pnp_verification_recovers_the_relative_pose(view_pair, matcher):
     assert v.scale == pytest.approx(1.0, abs=1e-9) and v.n_inliers >= 100 and v.reproj_rmse_px < 1.5
 
 
+def test_verification_geometry_runs_with_the_map_lock_released(view_pair, monkeypatch):
+    """The back end's concurrent listener holds the map lock; ``verify`` reads the keypoints' 3D
+    positions under it, then gives it up for matching and RANSAC, and holds it again after."""
+    import slam.loop_closing as lcm
+    from slam.concurrency import MapLock
+
+    ds, kf, a, b, T_b_a = view_pair
+    lock, seen = MapLock(), []
+    real = lcm.match_descriptors
+    monkeypatch.setattr(lcm, "match_descriptors", lambda *a, **k: (seen.append(lock._lock.locked()), real(*a, **k))[1])
+    lc = LoopCloser(LoopClosingConfig(), ds.camera, mode="se3")
+    lc.unlocked = lock.released
+    with lock:
+        v = lc.verify(kf(1, b), kf(0, a))
+        assert lock._lock.locked()  # held again for the caller
+    assert v.ok, v.reason
+    assert seen == [False]
+
+
 def test_sim3_verification_recovers_the_depth_scale(view_pair):
     ds, kf, a, b, T_b_a = view_pair
     lc = LoopCloser(LoopClosingConfig(), ds.camera, mode="sim3")
