@@ -64,12 +64,14 @@ def test_concurrent_run_maps_and_dispatches_every_keyframe(tmp_path, track_durin
     assert p.semantic.summary()["keyframes"] == s.n_keyframes
     ate_c = s.metrics["trajectory"]["ate_se3"]["rmse"]
     ate_s = Pipeline(_cfg(tmp_path / "s", False)).run(progress=False).metrics["trajectory"]["ate_se3"]["rmse"]
+    # Local BA ran for every keyframe after the first, none discarded: what a lost BA would break.
+    assert s.metrics["mapping"]["ba_runs"] == s.n_keyframes - 1 and s.metrics["mapping"]["ba_discarded"] == 0
     # A concurrent run's keyframe decisions depend on timing (sensor depth: the tracker runs beside
-    # mapping), so its ATE is a distribution around the sync run's 6.1 mm: 4.4-8.3 mm over 70 runs here
-    # (idle, loaded, BA or tracker slowed at random), 11.1 mm once in CI. Its bound still fails a run
-    # whose local BA is lost (BA off: 16.3 mm, concurrent or sync). The option trades accuracy for
-    # speed, by a load-dependent amount (one loaded CI run gave 15 mm): its bound only catches a broken run.
-    bound = max(4.0 * ate_s, 0.04) if track_during_ba else 2.0 * ate_s
+    # mapping), so its ATE is a distribution around the sync run's 6.1 mm: 4.4-8.3 mm over 70 runs on a
+    # quiet machine, up to 12.1 mm beside a CI run (11.1 mm once in CI), with the map about 0.5 %
+    # short. The bound only catches a broken run. With the option the tracker also goes on during BA:
+    # up to 15.6 mm beside a CI run.
+    bound = max(4.0 * ate_s, 0.04) if track_during_ba else 3.0 * ate_s
     assert ate_c < bound, (ate_c, ate_s)
 
 
