@@ -64,8 +64,10 @@ def test_concurrent_run_maps_and_dispatches_every_keyframe(tmp_path, track_durin
     assert p.semantic.summary()["keyframes"] == s.n_keyframes
     ate_c = s.metrics["trajectory"]["ate_se3"]["rmse"]
     ate_s = Pipeline(_cfg(tmp_path / "s", False)).run(progress=False).metrics["trajectory"]["ate_se3"]["rmse"]
-    # Local BA ran for every keyframe after the first, none discarded: what a lost BA would break.
-    assert s.metrics["mapping"]["ba_runs"] == s.n_keyframes - 1 and s.metrics["mapping"]["ba_discarded"] == 0
+    # Local BA ran for every keyframe after the first, and none was discarded except across a loop
+    # correction (the sync run of these frames closes one loop): what a lost BA would break.
+    m = s.metrics["mapping"]
+    assert m["ba_runs"] == s.n_keyframes - 1 and m["ba_discarded"] <= s.metrics["loops"]["loops_accepted"]
     # A concurrent run's keyframe decisions depend on timing (sensor depth: the tracker runs beside
     # mapping), so its ATE is a distribution around the sync run's 6.1 mm: 4.4-8.3 mm over 70 runs on a
     # quiet machine, up to 12.1 mm beside a CI run (11.1 mm once in CI), with the map about 0.5 %
