@@ -457,12 +457,7 @@ class Frontend:
             window = window + list(self.pending_mapping)
         else:
             window = self.mapper.covis.local_window(ref, self.cfg.local_keyframes, 1)
-        # Sorted and unique by a mask over the map (a sort of the window's ids cost 3-4 ms a frame).
-        pick = np.zeros(len(self.map) + 1, bool)  # the last entry takes the -1s of unmatched keypoints
-        for j in window:
-            pick[self.keyframes[j].point_ids] = True
-        pick[-1] = False
-        return np.flatnonzero(pick[:-1] & self.map.alive[:len(self.map)])
+        return self.map.live_ids(self.keyframes[j].point_ids for j in window)
 
     def _match_by_projection(self, feats: Features, point_ids: np.ndarray, T_world_cam: np.ndarray, radius_px: float) -> tuple[_Matches, np.ndarray]:
         """Match map points to keypoints near their projections under ``T_world_cam``.

@@ -360,22 +360,17 @@ class LocalMapper:
         n = 0
         changed = {kf.id}
         for j in neigh:
-            n += self._fuse_into(self.keyframes[j], kf.point_ids[kf.point_ids >= 0], touched, changed)
-        theirs = np.concatenate([self.keyframes[j].point_ids for j in neigh] + [np.zeros(0, np.int64)])
-        n += self._fuse_into(kf, theirs[theirs >= 0], touched, changed)
+            n += self._fuse_into(self.keyframes[j], [kf.point_ids], touched, changed)
+        n += self._fuse_into(kf, [self.keyframes[j].point_ids for j in neigh], touched, changed)
         for j in changed:
             self.covis.update(self.keyframes[j], mp)
         return n
 
-    def _fuse_into(self, kf: Keyframe, point_ids: np.ndarray, touched: set[int], changed: set[int]) -> int:
-        """Project ``point_ids`` into ``kf``: merge with the keypoint's point or add an observation (ORB-SLAM's Fuse)."""
+    def _fuse_into(self, kf: Keyframe, point_ids: list[np.ndarray], touched: set[int], changed: set[int]) -> int:
+        """Project the points of the keypoint -> point tables ``point_ids`` into ``kf``: merge with the
+        keypoint's point or add an observation (ORB-SLAM's Fuse)."""
         mp, cam, sf = self.map, self.camera, self.scale_factor
-        # The live points of point_ids that kf does not observe yet (kf.point_ids mirrors mp.obs),
-        # sorted: set operations on a mask over the map, not sorts of the ids.
-        pick = np.zeros(len(mp), bool)
-        pick[point_ids] = True
-        pick[kf.point_ids[kf.point_ids >= 0]] = False
-        ids = np.flatnonzero(pick & mp.alive[:len(mp)])
+        ids = mp.live_ids(point_ids, exclude=kf.point_ids)  # those kf does not observe yet (kf.point_ids mirrors mp.obs)
         if len(ids) == 0:
             return 0
         T_cw = inv_se3(kf.T_world_cam)
@@ -432,9 +427,7 @@ class LocalMapper:
         window = [j for j in self.covis.local_window(kf.id, self.ba_window, cfg.ba.min_covisibility)
                   if not self.keyframes[j].culled]
         wset = set(window)
-        pts = np.unique(np.concatenate([self.keyframes[j].point_ids for j in window]))
-        pts = pts[(pts >= 0)]
-        pts = pts[mp.alive[pts]]
+        pts = mp.live_ids(self.keyframes[j].point_ids for j in window)
         if len(pts) == 0:
             return {}
         # Fixed keyframes: outside the window, observing the window's points (so among the window's

@@ -8,6 +8,7 @@ none). The two views are kept consistent by ``add_observation`` / ``erase_observ
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from itertools import chain
 
@@ -72,6 +73,18 @@ class MapPoints:
     @property
     def n_alive(self) -> int:
         return int(self.alive.sum())
+
+    def live_ids(self, point_ids: Iterable[np.ndarray], exclude: np.ndarray | None = None) -> np.ndarray:
+        """The sorted unique ids of the live points in the arrays ``point_ids`` (keyframes' keypoint ->
+        point tables, -1 = none), less those in ``exclude``: a mask over the map, not a sort of the ids
+        (a frame's local map and every fusion search ask for one)."""
+        pick = np.zeros(len(self) + 1, bool)  # the last entry takes the -1s
+        for ids in point_ids:
+            pick[ids] = True
+        if exclude is not None:
+            pick[exclude] = False
+        pick[-1] = False
+        return np.flatnonzero(pick[:-1] & self.alive)
 
     def add(self, xyz: np.ndarray, desc: np.ndarray, weight: np.ndarray, kf_id: int, color: np.ndarray) -> np.ndarray:
         """Append points (without observations: see ``add_observation``); returns their ids (K,) int64.

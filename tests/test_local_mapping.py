@@ -161,3 +161,16 @@ def test_ba_window_is_wide_without_depth():
     assert WIDE_WINDOW_KEYFRAMES > 5
     set_cfg = FrontendConfig.model_validate({"mapping": {"ba": {"window_keyframes": 12}}})
     assert {Frontend(set_cfg, ds.camera, depth_kind=k).mapper.ba_window for k in ("sensor", "none")} == {12}
+
+
+def test_live_ids_is_the_sorted_unique_live_set():
+    """``MapPoints.live_ids``: what np.unique of the tables gives, less -1s, dead and excluded points."""
+    from slam.map import MapPoints
+
+    mp = MapPoints()
+    mp.add(np.zeros((10, 3)), np.zeros((10, 32), np.uint8), np.zeros(10), 0, np.zeros((10, 3), np.uint8))
+    mp.alive[[3, 7]] = False
+    a, b = np.array([5, -1, 3, 9, 5]), np.array([-1, 0, 7, 2, 9])
+    assert mp.live_ids([a, b]).tolist() == [0, 2, 5, 9]
+    assert mp.live_ids([a, b], exclude=np.array([9, -1, 0])).tolist() == [2, 5]
+    assert mp.live_ids([]).tolist() == []
