@@ -350,13 +350,13 @@ class Pipeline:
                 maps_due = _MapWrites(cfg.output.map_every_n_keyframes, cfg.output.map_write_max_share)
                 frames = self._frames()
                 t_end = time.perf_counter()
-                for i, (frame, depth_pre, t_depth), t_load in frames:
+                for i, (frame, t_load, depth_pre, t_depth, detected), _ in frames:
                     if stop.signum is not None:
                         break
                     t0 = time.perf_counter()
-                    result, depth = self.system.process(frame, depth_pre)
+                    result, depth = self.system.process(frame, depth_pre, detected)
                     if t_depth is not None:
-                        result.timings_ms["depth"] = t_depth  # computed ahead, in the prefetch thread
+                        result.timings_ms["depth"] = t_depth  # computed ahead, in the prefetch thread (features too)
                     t_out = time.perf_counter()
                     lock.__enter__()
                     self.system.frontend.follow_reference(result)
@@ -425,22 +425,18 @@ class Pipeline:
         return summary
 
     def _frames(self):
-        """(index, (frame, depth or False), load ms) per frame: read here (sync), or by a prefetch
-        thread a frame ahead, with the frame's depth (concurrent)."""
+        """(index, (frame, load ms, depth or False, depth ms, features), ms) per frame: read here
+        (sync), or by a prefetch thread two frames ahead with the frame's depth and features
+        (concurrent, ``SlamSystem.prepare``)."""
         ds = self.dataset
         if not self.system.concurrent:
             return _SyncFrames(ds, self.indices)
         from slam.concurrency import Prefetcher
 
-        source = self.system.depth_source
-
         def load(i):
-            frame = ds[i]
-            if self.system.keyframe_depth_only:
-                return frame, False, None  # depth on keyframes only, by the tracker
             t0 = time.perf_counter()
-            depth = source.depth(frame)
-            return frame, depth, (time.perf_counter() - t0) * 1000.0
+            frame = ds[i]
+            return frame, (time.perf_counter() - t0) * 1000.0, *self.system.prepare(frame)
 
         return Prefetcher(load, self.indices, depth=2)
 
@@ -588,7 +584,8 @@ class _SyncFrames:
         for i in self.indices:
             t0 = time.perf_counter()
             frame = self.ds[i]
-            yield i, (frame, False, None), (time.perf_counter() - t0) * 1000.0
+            t_load = (time.perf_counter() - t0) * 1000.0
+            yield i, (frame, t_load, False, None, None), t_load
 
     def close(self) -> None:
         pass

@@ -224,33 +224,25 @@ class Frontend:
 
     # ----------------------------------------------------------------- per frame
     def track(self, index: int, timestamp_s: float, rgb: np.ndarray,
-              depth_m: np.ndarray | Callable[[], np.ndarray] | None, rgb_right: np.ndarray | None = None) -> FrameResult:
+              depth_m: np.ndarray | Callable[[], np.ndarray] | None, rgb_right: np.ndarray | None = None,
+              detected: tuple[Features, dict[str, float]] | None = None) -> FrameResult:
         """Track one frame.
 
         rgb: (H, W, 3) uint8. depth_m: (H, W) float32 metres (0 = invalid), validated by the depth
         source, or None; or a function giving it, called only if the frame starts a map or becomes a
         keyframe (the other frames track without a depth term; ``lazy_depth`` keeps what it gave).
         rgb_right: (H, W, 3) uint8 rectified right image, needed (and only used) with ``keypoint_depth``.
+        detected: what ``detect`` gave for this frame when a prefetch thread ran it ahead, else None.
         """
-        timings: dict[str, float] = {}
-        t0 = time.perf_counter()
         self._depth_fn, self.lazy_depth = (depth_m, None) if callable(depth_m) else (None, None)
         if self._depth_fn is not None:
             depth_m = None
-        if self.keypoint_depth is None:
-            feats = extract_features(self.extractor, rgb, self.scaled_depth(depth_m), self.camera)
-            timings["features"] = _ms(t0)
-        else:
-            if rgb_right is None:
-                raise DepthError(f"frame {index} has no right image; sparse stereo depth needs a rectified pair")
-            gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
-            feats = extract_features(self.extractor, gray, None, self.camera)
-            timings["features"] = _ms(t0)
-            t0 = time.perf_counter()
-            d = self.keypoint_depth(gray, cv2.cvtColor(rgb_right, cv2.COLOR_RGB2GRAY), feats)
-            feats.depth_m = self.scaled_depth(d)
+        if detected is None:
+            detected = self.detect(index, rgb, depth_m, rgb_right)
+        feats, timings = detected[0], dict(detected[1])
+        if self.depth_scale != 1.0:
+            feats.depth_m = self.scaled_depth(feats.depth_m)
             feats.xyz_cam = backproject(feats.uv, feats.depth_m, self.K)
-            timings["stereo"] = _ms(t0)
         if self.before_map_access is not None:
             t0 = time.perf_counter()
             self.before_map_access()
@@ -260,6 +252,31 @@ class Frontend:
             if self.keyframes:
                 result.T_world_ref = self.keyframes[-1].T_world_cam.copy()
             return result
+
+    def detect(self, index: int, rgb: np.ndarray, depth_m: np.ndarray | None,
+               rgb_right: np.ndarray | None = None) -> tuple[Features, dict[str, float]]:
+        """The frame's ORB features with the depth source's keypoint depths, and their timings (ms).
+
+        Reads nothing of the map, so a prefetch thread may run it ahead of tracking; the depths are
+        the source's own, and ``track`` puts them in the map's current scale (``depth_scale``).
+        depth_m: as ``track``'s, None for none or a lazy one; rgb_right: the sparse stereo pair's right image.
+        """
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        if self.keypoint_depth is None:
+            feats = extract_features(self.extractor, rgb, depth_m, self.camera)
+            timings["features"] = _ms(t0)
+            return feats, timings
+        if rgb_right is None:
+            raise DepthError(f"frame {index} has no right image; sparse stereo depth needs a rectified pair")
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+        feats = extract_features(self.extractor, gray, None, self.camera)
+        timings["features"] = _ms(t0)
+        t0 = time.perf_counter()
+        feats.depth_m = self.keypoint_depth(gray, cv2.cvtColor(rgb_right, cv2.COLOR_RGB2GRAY), feats)
+        feats.xyz_cam = backproject(feats.uv, feats.depth_m, self.K)
+        timings["stereo"] = _ms(t0)
+        return feats, timings
 
     def follow_reference(self, result: FrameResult) -> None:
         """With the map lock held again after ``track``: a frame tracked against a keyframe that

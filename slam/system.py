@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from slam.concurrency import BundleAdjustProcess, KeyframeWorker, MapLock
 
 from slam.depth import DepthConfig, DepthPredictor, DepthSource, build_depth_source
+from slam.features import Features
 from slam.frontend import FrameResult, Frontend, FrontendConfig, Keyframe
 from slam.relocalization import RelocalizationConfig
 from slam.stereo_sparse import SparseStereo
@@ -142,11 +143,26 @@ class SlamSystem:
     def concurrent(self) -> bool:
         return self.worker is not None
 
-    def process(self, frame: Frame, depth: np.ndarray | None | bool = False) -> tuple[FrameResult, np.ndarray]:
+    def prepare(self, frame: Frame) -> tuple[np.ndarray | None | bool, float | None, tuple[Features, dict[str, float]]]:
+        """The frame's work that reads no map: its depth (False when it is left to keyframes, timed
+        in ms, else None) and its features (``Frontend.detect``). A prefetch thread runs it ahead of
+        tracking; ``process(frame, depth, detected)`` takes the results."""
+        if self.keyframe_depth_only:
+            depth, t_depth = False, None
+        else:
+            t0 = time.perf_counter()
+            depth = self.depth_source.depth(frame)
+            t_depth = (time.perf_counter() - t0) * 1000.0
+        detected = self.frontend.detect(frame.index, frame.rgb, None if depth is False else depth, frame.rgb_right)
+        return depth, t_depth, detected
+
+    def process(self, frame: Frame, depth: np.ndarray | None | bool = False,
+                detected: tuple[Features, dict[str, float]] | None = None) -> tuple[FrameResult, np.ndarray]:
         """Depth + tracking for one frame. Returns the result and the validated depth_m (H, W) float32
         (None: mono, and sparse stereo, whose keypoint depths come from ``frame.rgb_right`` in the frontend).
 
-        ``depth``: the frame's depth when the caller computed it already (a prefetch thread), else False.
+        ``depth``: the frame's depth when the caller computed it already (a prefetch thread), else False;
+        ``detected``: likewise the frame's ``prepare``.
         """
         t0 = time.perf_counter()
         lazy = depth is False and self.keyframe_depth_only
@@ -155,7 +171,7 @@ class SlamSystem:
         elif depth is False:
             depth = self.depth_source.depth(frame)
         t_depth = (time.perf_counter() - t0) * 1000.0
-        result = self.frontend.track(frame.index, frame.timestamp_s, frame.rgb, depth, frame.rgb_right)
+        result = self.frontend.track(frame.index, frame.timestamp_s, frame.rgb, depth, frame.rgb_right, detected)
         if lazy:
             depth = self.frontend.lazy_depth  # as the source gave it (scaled below)
             t_depth = result.timings_ms.pop("depth_keyframe", 0.0)

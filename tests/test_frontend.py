@@ -118,3 +118,31 @@ def test_keypoint_trees_reuse_rebuild_and_evict():
     trees.get(2, a), trees.get(3, c)  # key 1 is now the oldest of three: evicted
     assert trees.get(2, a) is not ta and trees.get(3, c).n == 70 and len(trees._trees) == 2
     assert 1 not in trees._trees
+
+
+def test_features_detected_ahead_on_a_thread_track_the_same(loop_run):
+    """``Frontend.detect`` run ahead (the concurrent run's prefetch thread) gives the poses that
+    tracking the frames inline gives, to the bit, also after a Sim(3) correction set a depth scale
+    (the prefetched depths are the source's own; ``track`` rescales them)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    ds, _, _ = loop_run
+    src = SensorDepth(DepthConfig())
+    frames = [ds[i] for i in range(30)]
+    runs = []
+    for ahead in (False, True):
+        fe = Frontend(FrontendConfig(), ds.camera)
+        with ThreadPoolExecutor(1) as pool:
+            det = [pool.submit(fe.detect, f.index, f.rgb, src.depth(f)) if ahead else None for f in frames]
+            poses = []
+            for i, f in enumerate(frames):
+                if i == 15:
+                    fe.depth_scale = 1.01
+                r = fe.track(f.index, f.timestamp_s, f.rgb, src.depth(f), detected=det[i] and det[i].result())
+                poses.append(r.T_world_cam)
+        runs.append(np.array(poses))
+    assert np.array_equal(runs[0], runs[1])
+    # The scale took effect: the frames after it moved (against a run that never sets one).
+    fe = Frontend(FrontendConfig(), ds.camera)
+    plain = np.array([fe.track(f.index, f.timestamp_s, f.rgb, src.depth(f)).T_world_cam for f in frames])
+    assert np.array_equal(plain[:15], runs[0][:15]) and not np.allclose(plain[20:], runs[0][20:], atol=1e-6)
