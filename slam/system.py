@@ -60,14 +60,19 @@ class SlamConfig(BaseModel):
     (``--sync``), but the map runs up to 2.5 % long (Sim(3) scale 0.999-1.025 against 0.996-1.016)
     and ATE SE(3) gets worse (median 0.33 against 0.18 m); monocular: Sim(3) 0.430 against 0.364 m.
     Off by default for metric accuracy; the fast option for learned depth."""
-    max_unmapped_keyframes: int | None = Field(None, ge=0)
+    max_unmapped_keyframes: int = Field(0, ge=0)
     """Concurrent mode: keyframes that may still wait for local mapping when the next frame is
-    tracked. None: 0 for learned depth and monocular, else ``queue_keyframes`` (metric depth makes
-    good points at once). KITTI 07 with the shipped net, starts 0-4: 1 gives 7.9-9.0 fps against
-    5.8-6.3, and ATE Sim(3) 0.266-0.43 m (median 0.298, seven runs) against 0.245-0.402 (median
-    0.290) with 0, whose runs equal ``--sync``'s (measured with a BA window of 5 keyframes, before
-    learned depth and mono got 25)."""
-
+    tracked. 0: the tracker waits for each keyframe's mapping, so it tracks on the map ``--sync``
+    tracks on and gives its poses (the 60-frame test sequence: 6.11 mm in every run, also with local
+    BA slowed at random and two busy loops beside it), while frame loading, depth, features, the
+    semantic map and loop closing run beside it. More lets the tracker run ahead on a map without
+    its newest points: on sensor and stereo depth no faster since features moved to the prefetch
+    thread (alternating runs, the demo 21.7 / 21.6 / 23.3 fps against 21.8 / 21.3 / 19.1 with 0,
+    KITTI 06 10.2 / 9.4 / 8.2 against 9.0 / 10.5 / 9.2), and less accurate (the demo 2.0-3.0 mm
+    against 2.4, KITTI 06 ATE SE(3) 0.067-0.088 m against 0.0704; it was the auto value for them,
+    2). KITTI 07 with the shipped net, starts 0-4: 1 gives 7.9-9.0 fps against 5.8-6.3, and ATE
+    Sim(3) 0.266-0.43 m (median 0.298, seven runs) against 0.245-0.402 (median 0.290) with 0
+    (measured with a BA window of 5 keyframes, before learned depth and mono got 25)."""
 
 class SlamSystem:
     """Depth-fed ORB-SLAM-style tracking with pluggable keyframe consumers."""
@@ -116,8 +121,7 @@ class SlamSystem:
             self.worker = KeyframeWorker("local-mapping", cfg.queue_keyframes)
             self.listener_worker = KeyframeWorker("keyframe-listeners", cfg.queue_keyframes)
             self.frontend.mapping_busy = lambda: self.worker.pending > 0
-            lag = cfg.max_unmapped_keyframes
-            self.max_unmapped = lag if lag is not None else (0 if cfg.depth.source in ("net", "mono") else cfg.queue_keyframes)
+            self.max_unmapped = cfg.max_unmapped_keyframes
             self.frontend.before_map_access = self._wait_for_mapping
             self.track_during_ba = cfg.track_during_ba
             if self.track_during_ba:

@@ -48,7 +48,7 @@ def test_sync_runs_are_identical(tmp_path):
 @pytest.mark.parametrize("track_during_ba", [False, True])
 def test_concurrent_run_maps_and_dispatches_every_keyframe(tmp_path, track_during_ba):
     """Every keyframe goes through local mapping and every listener once, none dropped; the
-    trajectory is as good as the sync run's (same frames). ``track_during_ba``: the tracker goes on
+    trajectory is the sync run's within 5 % (same frames). ``track_during_ba``: the tracker goes on
     during each keyframe's BA and a new keyframe waits for it; its trajectory within a loose bound."""
     cfg = _cfg(tmp_path / "c", True)
     cfg = cfg.model_copy(update={"slam": cfg.slam.model_copy(update={"track_during_ba": track_during_ba})})
@@ -68,13 +68,15 @@ def test_concurrent_run_maps_and_dispatches_every_keyframe(tmp_path, track_durin
     # correction (the sync run of these frames closes one loop): what a lost BA would break.
     m = s.metrics["mapping"]
     assert m["ba_runs"] == s.n_keyframes - 1 and m["ba_discarded"] <= s.metrics["loops"]["loops_accepted"]
-    # A concurrent run's keyframe decisions depend on timing (sensor depth: the tracker runs beside
-    # mapping), so its ATE is a distribution around the sync run's 6.1 mm: 4.4-8.3 mm over 70 runs on a
-    # quiet machine, up to 12.1 mm beside a CI run (11.1 mm once in CI), with the map about 0.5 %
-    # short. The bound only catches a broken run. With the option the tracker also goes on during BA:
-    # up to 15.6 mm beside a CI run.
-    bound = max(4.0 * ate_s, 0.04) if track_during_ba else 3.0 * ate_s
-    assert ate_c < bound, (ate_c, ate_s)
+    if not track_during_ba:
+        # The tracker waits for each keyframe's mapping (max_unmapped_keyframes 0), so it tracks on
+        # the sync run's map: ATE 1.0019 x the sync run's in every run measured, also with local BA
+        # or the listeners slowed at random; issue 13's bar is 5 %.
+        assert abs(ate_c / ate_s - 1.0) < 0.05, (ate_c, ate_s)
+    else:
+        # The tracker goes on during BA, so its keyframe decisions depend on timing: up to 15.6 mm
+        # (against 6.1) beside a CI run. The bound only catches a broken run.
+        assert ate_c < max(4.0 * ate_s, 0.04), (ate_c, ate_s)
 
 
 def test_worker_error_is_a_crash_with_one_line(tmp_path):
