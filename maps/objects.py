@@ -305,20 +305,21 @@ class ObjectMap:
         reach = max(r, cfg.merge_gap_m)
         if not groups:
             return []
-        lo = np.array([xyz[g].min(axis=0) for g in groups]) - reach
-        hi = np.array([xyz[g].max(axis=0) for g in groups]) + reach
-        trees: dict[int, cKDTree] = {}
-        for i in range(len(groups)):
-            # Candidates: later groups whose inflated bounding boxes overlap this one's (one vector test).
-            near = np.all(lo[i] <= hi[i + 1:], axis=1) & np.all(lo[i + 1:] <= hi[i], axis=1)
-            for j in (i + 1 + np.nonzero(near)[0]).tolist():
-                if find(i) == find(j):
-                    continue
-                tree = trees.setdefault(i, cKDTree(xyz[groups[i]]))
-                dist, _ = tree.query(xyz[groups[j]], distance_upper_bound=reach)
-                if np.mean(dist <= r) >= cfg.merge_fraction:
+        # Each pair's decision depends on the two groups alone, so the union (the connected groups)
+        # does not depend on the order: all candidates of a group are measured in one query.
+        for i, js in _overlapping_boxes(groups, xyz, reach):
+            js = [j for j in js if find(i) != find(j)]
+            if not js:
+                continue
+            sizes = np.fromiter((len(groups[j]) for j in js), np.int64, len(js))
+            starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+            dist, _ = cKDTree(xyz[groups[i]]).query(xyz[np.concatenate([groups[j] for j in js])], distance_upper_bound=reach)
+            within = np.add.reduceat((dist <= r).astype(np.int64), starts) / sizes
+            seen = np.add.reduceat(np.isfinite(dist).astype(np.int64), starts) > 0
+            for j, w, s_ in zip(js, within.tolist(), seen.tolist()):
+                if w >= cfg.merge_fraction:
                     parent[find(j)] = find(i)
-                elif np.isfinite(dist).any():
+                elif s_:
                     di, dj = det_of(i), det_of(j)
                     if len({di[d] for d in di.keys() & dj.keys()}) >= cfg.merge_shared_keyframes:
                         parent[find(j)] = find(i)
@@ -404,3 +405,28 @@ class ObjectMap:
         new_size = size.copy()
         new_size[2] += ext
         return center - R[:, 2] * (ext / 2), new_size, float(ext)
+
+
+def _overlapping_boxes(groups: list[np.ndarray], xyz: np.ndarray, reach: float, block: int = 256) -> list[tuple[int, list[int]]]:
+    """For each group i (non-empty point id arrays) with any, the later groups j > i whose bounding
+    boxes, each grown by ``reach``, overlap its box: the candidates for merging, in order.
+
+    Boxes by one ``reduceat`` over the concatenated groups and the overlaps by blocks of rows
+    against all groups, instead of two reductions and a vector test per group (a recluster of
+    KITTI 07's final map has about 2900 groups, and that loop was a third of its time)."""
+    sizes = np.fromiter((len(g) for g in groups), np.int64, len(groups))
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    pts = xyz[np.concatenate(groups)]
+    lo = np.minimum.reduceat(pts, starts, axis=0) - reach
+    hi = np.maximum.reduceat(pts, starts, axis=0) + reach
+    out: list[tuple[int, list[int]]] = []
+    n = len(groups)
+    for b in range(0, n, block):
+        rows = np.arange(b, min(b + block, n))
+        near = np.all(lo[rows, None] <= hi[None], axis=2) & np.all(lo[None] <= hi[rows, None], axis=2)
+        near &= np.arange(n)[None] > rows[:, None]
+        for r, row in zip(rows.tolist(), near):
+            js = np.flatnonzero(row)
+            if len(js):
+                out.append((r, js.tolist()))
+    return out

@@ -354,3 +354,24 @@ def test_missing_object_model_is_a_clear_error(tmp_path):
 
     with pytest.raises(ExportError, match="cup.ply: object model not found"):
         load_model_points(tmp_path / "cup.ply")
+
+
+def test_merge_candidates_are_the_groups_whose_grown_boxes_overlap():
+    """``maps.objects._overlapping_boxes`` (the recluster's merge candidates, found by blocks)
+    lists, for each group, exactly the later groups whose bounding boxes grown by the reach
+    overlap its own, in order, as a test of every pair finds them."""
+    from maps.objects import _overlapping_boxes
+
+    rng = np.random.default_rng(3)
+    xyz = rng.uniform(0.0, 6.0, (2000, 3))
+    groups = sorted(np.split(rng.permutation(2000), np.sort(rng.choice(np.arange(1, 2000), 600, replace=False))), key=len, reverse=True)
+    reach = 0.2
+    lo = np.array([xyz[g].min(axis=0) for g in groups]) - reach
+    hi = np.array([xyz[g].max(axis=0) for g in groups]) + reach
+    want = {}
+    for i in range(len(groups)):
+        for j in range(i + 1, len(groups)):
+            if np.all(lo[i] <= hi[j]) and np.all(lo[j] <= hi[i]):
+                want.setdefault(i, []).append(j)
+    got = _overlapping_boxes(groups, xyz, reach, block=64)
+    assert got == sorted(want.items()) and 0 < sum(map(len, want.values())) < len(groups) ** 2 / 2
