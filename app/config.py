@@ -46,19 +46,19 @@ class OutputConfig(BaseModel):
     out_dir: str = "results"
     """Root of the results folders: ``<out_dir>/<dataset>-<sequence>/<timestamp>/``."""
     map_every_n_keyframes: int = Field(10, ge=1)
-    """Rewrite ``map_points.npz``, the semantic files and ``map.npz`` every this-many keyframes (and
-    at the end), as ``map_write_max_share`` allows."""
-    map_write_max_share: float = Field(0.02, gt=0, le=1)
-    """The semantic files and ``map.npz`` cost more as the map grows: after a write that took t
-    seconds, the next waits at least t * (1 / share - 1) seconds, so they take at most this share
-    of the run (``map_points.npz`` and ``metrics.json`` still follow ``status_every_s``). A write
-    holds the map and the frame behind it waits. On the long synthetic run (``semslam bench pipeline
-    --case long``: 5000 frames, 500 keyframes, six loops closed in its last 170 frames) the writes
-    and those loops were more than 1 % of the last 1000 frames with 0.1: their p99 was 1.60 times
-    that of frames 500-1500 (245 against 153 ms, 16.7 fps). With 0.02: 1.05 times (127 against
-    120 ms, 18.8 fps). The price: the last write (map.npz 128 MB, 0.8 s CPU, with the semantic
-    files 1.8 s in all) is followed by none for 50 times as long, so after a kill -9 these files
-    can be that old; the end of a run writes them all."""
+    """Rewrite ``map_points.npz``, the semantic files and ``map.npz`` at least this-many keyframes
+    apart (and at the end), as ``map_write_growth`` allows."""
+    map_write_growth: float = Field(2.0, ge=1.0)
+    """The semantic files and ``map.npz`` cost more as the map grows (the semantic map reclusters
+    every point; a write holds the map and the frame behind it waits), so after a write at n
+    keyframes the next waits for growth x n: the writes at 1, 11, 22, 44, 88, ... keyframes cost
+    about growth / (growth - 1) times the last one in all, a share of the run that does not grow
+    with its length. The schedule counts keyframes only, so ``--sync`` writes at the same keyframes
+    in every run (the recluster carries instance ids over from its last run: a schedule by the
+    writes' time, as before, let ``objects.json`` differ between two runs). ``map_points.npz`` and
+    ``metrics.json`` still follow ``status_every_s``; after a kill -9 the semantic files and
+    ``map.npz`` are those of a map at least 1 / growth of the one reached; the end of a run
+    writes them all. 1: every ``map_every_n_keyframes``."""
     status_every_s: float = Field(5.0, gt=0)
     """Rewrite ``metrics.json`` (status "running", counts so far) and, when keyframes were added,
     ``map_points.npz`` at least this often, so a killed run leaves them this fresh (the semantic

@@ -14,7 +14,6 @@ import signal
 import sys
 import threading
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -347,7 +346,7 @@ class Pipeline:
                 bar = _progress(progress, len(self.indices))
                 t_flush = time.perf_counter()
                 kf_flushed = 0
-                maps_due = _MapWrites(cfg.output.map_every_n_keyframes, cfg.output.map_write_max_share)
+                maps_due = _MapWrites(cfg.output.map_every_n_keyframes, cfg.output.map_write_growth)
                 frames = self._frames()
                 t_end = time.perf_counter()
                 for i, (frame, t_load, depth_pre, t_depth, detected), _ in frames:
@@ -368,8 +367,8 @@ class Pipeline:
                     if result.keyframe_id is not None:
                         writer.keyframe(kfs[result.keyframe_id])
                         if maps_due.due(len(kfs)):
-                            with maps_due.timed(len(kfs)):
-                                self._write_maps(writer)
+                            self._write_maps(writer)
+                            maps_due.written(len(kfs))
                             kf_flushed, t_flush = len(kfs), time.perf_counter()
                     summary.n_frames += 1
                     summary.n_lost += result.state == "LOST"
@@ -592,29 +591,21 @@ class _SyncFrames:
 
 
 class _MapWrites:
-    """When the whole-map files (semantic files, ``map.npz``) are rewritten during a run: every
-    ``every`` keyframes, and no sooner after the last write than that write's cost allows for
-    ``max_share`` of the run's time. Their cost grows with the map (the semantic map reclusters
-    every point), so a long run writes them less often instead of slowing down (Issue 13: on
-    KITTI 07 the eight writes of 160 frames held the map for about 0.5 s each)."""
+    """When the whole-map files (semantic files, ``map.npz``) are rewritten during a run: at the
+    first keyframe, then once the map has ``every`` more keyframes and ``growth`` times as many as
+    at the last write (``OutputConfig.map_write_growth``). By keyframe counts alone, so a
+    ``--sync`` run writes at the same keyframes every time."""
 
-    def __init__(self, every: int, max_share: float):
-        self.every, self.max_share = every, max_share
+    def __init__(self, every: int, growth: float):
+        self.every, self.growth = every, growth
         self._kf_written: int | None = None
-        self._not_before = 0.0
 
     def due(self, n_keyframes: int) -> bool:
-        if self._kf_written is None:
-            return True
-        return n_keyframes - self._kf_written >= self.every and time.perf_counter() >= self._not_before
+        last = self._kf_written
+        return last is None or (n_keyframes - last >= self.every and n_keyframes >= self.growth * last)
 
-    @contextmanager
-    def timed(self, n_keyframes: int):
-        t0 = time.perf_counter()
-        yield
-        t1 = time.perf_counter()
+    def written(self, n_keyframes: int) -> None:
         self._kf_written = n_keyframes
-        self._not_before = t1 + (t1 - t0) * (1.0 / self.max_share - 1.0)
 
 
 class _HeldLock:

@@ -58,19 +58,17 @@ def test_sensor_run_on_synthetic_loop_meets_ate_bound(tmp_path):
     assert s.metrics["trajectory"]["ate_se3"]["rmse"] < 0.02
 
 
-def test_whole_map_writes_keep_to_their_share_of_the_run():
-    """The semantic files and map.npz: the first keyframe, then every N keyframes, but never sooner
-    after a write than its cost allows for the configured share of the run."""
-    import time
-
+def test_whole_map_writes_at_growing_map_sizes():
+    """The semantic files and map.npz: the first keyframe, then at least N keyframes later and at
+    twice the keyframes of the last write; by keyframe counts alone (the same in every run)."""
     from app.pipeline import _MapWrites
 
-    w = _MapWrites(every=10, max_share=0.1)
-    assert w.due(1)
-    with w.timed(1):
-        time.sleep(0.05)  # a 50 ms write: the next waits at least 0.45 s
-    assert not w.due(5), "only 4 keyframes since the last write"
-    assert not w.due(11), "10 keyframes, but the last write's cost forbids another yet"
-    time.sleep(0.5)
-    assert w.due(11)
-    assert not w.due(10)
+    w = _MapWrites(every=10, growth=2.0)
+    written = []
+    for n in range(1, 200):
+        if w.due(n):
+            w.written(n)
+            written.append(n)
+    assert written == [1, 11, 22, 44, 88, 176]
+    w = _MapWrites(every=10, growth=1.0)
+    assert [n for n in range(1, 40) if w.due(n) and (w.written(n) or True)] == [1, 11, 21, 31]
