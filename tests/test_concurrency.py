@@ -25,7 +25,7 @@ def _cfg(tmp_path, concurrent: bool, n_frames: int = 60, **over):
 
 def test_sync_runs_are_identical(tmp_path):
     """--sync: two runs of the same frames (two ``semslam run --sync`` processes) give bit-identical
-    poses and the same map."""
+    poses, the same map and the same objects."""
     import subprocess
     import sys
     from pathlib import Path
@@ -43,6 +43,8 @@ def test_sync_runs_are_identical(tmp_path):
     m0, m1 = (json.loads((d / "metrics.json").read_text()) for d in dirs)
     assert (m0["keyframes"], m0["map_points"]) == (m1["keyframes"], m1["map_points"])
     assert m0["concurrency"] == {"mode": "sync"}
+    # The semantic files too (their writes are scheduled by keyframe counts, not by time).
+    assert (dirs[0] / "objects.json").read_bytes() == (dirs[1] / "objects.json").read_bytes()
 
 
 @pytest.mark.parametrize("track_during_ba", [False, True])
