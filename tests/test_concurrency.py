@@ -31,10 +31,12 @@ def test_sync_runs_are_identical(tmp_path):
     from pathlib import Path
 
     repo = Path(__file__).resolve().parents[1]
+    preset = tmp_path / "oracle.yaml"  # the synthetic scene's labels as the detector (a stand-in): objects without weights
+    preset.write_text("detector:\n  name: oracle\n")
     dirs = []
     for k in range(2):
         out = tmp_path / str(k)
-        r = subprocess.run([sys.executable, "-m", "app.cli", "run", "synthetic", "--opt", "n_frames=60", "--opt", "width=320",
+        r = subprocess.run([sys.executable, "-m", "app.cli", "run", "synthetic", "-c", str(preset), "--opt", "n_frames=60", "--opt", "width=320",
                             "--opt", "height=240", "--sync", "--no-progress", "-o", str(out)], cwd=repo, capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
         dirs.append(next(out.rglob("metrics.json")).parent)
@@ -44,7 +46,8 @@ def test_sync_runs_are_identical(tmp_path):
     assert (m0["keyframes"], m0["map_points"]) == (m1["keyframes"], m1["map_points"])
     assert m0["concurrency"] == {"mode": "sync"}
     # The semantic files too (their writes are scheduled by keyframe counts, not by time).
-    assert (dirs[0] / "objects.json").read_bytes() == (dirs[1] / "objects.json").read_bytes()
+    objects = [json.loads((d / "objects.json").read_text()) for d in dirs]
+    assert objects[0]["oracle"] and objects[0]["objects"] and objects[0] == objects[1]
 
 
 @pytest.mark.parametrize("track_during_ba", [False, True])
