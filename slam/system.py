@@ -74,6 +74,7 @@ class SlamConfig(BaseModel):
     Sim(3) 0.266-0.43 m (median 0.298, seven runs) against 0.245-0.402 (median 0.290) with 0
     (measured with a BA window of 5 keyframes, before learned depth and mono got 25)."""
 
+
 class SlamSystem:
     """Depth-fed ORB-SLAM-style tracking with pluggable keyframe consumers."""
 
