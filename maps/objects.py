@@ -311,9 +311,8 @@ class ObjectMap:
             js = [j for j in js if find(i) != find(j)]
             if not js:
                 continue
-            sizes = np.fromiter((len(groups[j]) for j in js), np.int64, len(js))
-            starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-            dist, _ = cKDTree(xyz[groups[i]]).query(xyz[np.concatenate([groups[j] for j in js])], distance_upper_bound=reach)
+            members, starts, sizes = _concatenated([groups[j] for j in js])
+            dist, _ = cKDTree(xyz[groups[i]]).query(xyz[members], distance_upper_bound=reach)
             within = np.add.reduceat((dist <= r).astype(np.int64), starts) / sizes
             seen = np.add.reduceat(np.isfinite(dist).astype(np.int64), starts) > 0
             for j, w, s_ in zip(js, within.tolist(), seen.tolist()):
@@ -414,9 +413,8 @@ def _overlapping_boxes(groups: list[np.ndarray], xyz: np.ndarray, reach: float, 
     Boxes by one ``reduceat`` over the concatenated groups and the overlaps by blocks of rows
     against all groups, instead of two reductions and a vector test per group (a recluster of
     KITTI 07's final map has about 2900 groups, and that loop was a third of its time)."""
-    sizes = np.fromiter((len(g) for g in groups), np.int64, len(groups))
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    pts = xyz[np.concatenate(groups)]
+    members, starts, _ = _concatenated(groups)
+    pts = xyz[members]
     lo = np.minimum.reduceat(pts, starts, axis=0) - reach
     hi = np.maximum.reduceat(pts, starts, axis=0) + reach
     out: list[tuple[int, list[int]]] = []
@@ -430,3 +428,9 @@ def _overlapping_boxes(groups: list[np.ndarray], xyz: np.ndarray, reach: float, 
             if len(js):
                 out.append((r, js.tolist()))
     return out
+
+
+def _concatenated(groups: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The non-empty arrays ``groups`` end to end, with each one's start and size there (for ``reduceat``)."""
+    sizes = np.fromiter((len(g) for g in groups), np.int64, len(groups))
+    return np.concatenate(groups), np.concatenate([[0], np.cumsum(sizes)[:-1]]), sizes

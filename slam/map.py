@@ -83,7 +83,6 @@ class MapPoints:
             pick[ids] = True
         if exclude is not None:
             pick[exclude] = False
-        pick[-1] = False
         return np.flatnonzero(pick[:-1] & self.alive)
 
     def add(self, xyz: np.ndarray, desc: np.ndarray, weight: np.ndarray, kf_id: int, color: np.ndarray) -> np.ndarray:

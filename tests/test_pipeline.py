@@ -63,12 +63,13 @@ def test_whole_map_writes_at_growing_map_sizes():
     twice the keyframes of the last write; by keyframe counts alone (the same in every run)."""
     from app.pipeline import _MapWrites
 
-    w = _MapWrites(every=10, growth=2.0)
-    written = []
-    for n in range(1, 200):
-        if w.due(n):
-            w.written(n)
-            written.append(n)
-    assert written == [1, 11, 22, 44, 88, 176]
-    w = _MapWrites(every=10, growth=1.0)
-    assert [n for n in range(1, 40) if w.due(n) and (w.written(n) or True)] == [1, 11, 21, 31]
+    def schedule(growth: float, upto: int) -> list[int]:
+        w, written = _MapWrites(every=10, growth=growth), []
+        for n in range(1, upto):
+            if w.due(n):
+                w.written(n)
+                written.append(n)
+        return written
+
+    assert schedule(2.0, 200) == [1, 11, 22, 44, 88, 176]
+    assert schedule(1.0, 40) == [1, 11, 21, 31]
