@@ -4,13 +4,13 @@
 # arbitrary). Either way the scale drifts: Sim(3) pose graph.
 #   semslam run kitti PATH -s 07 --config configs/kitti_mono.yaml                       # the shipped network
 #   semslam run kitti PATH -s 07 --config configs/kitti_mono.yaml --depth-weights W.pth  # your network
-#   semslam run kitti PATH -s 07 --config configs/kitti_mono.yaml --depth mono           # no network
+#   semslam run kitti PATH -s 07 --config configs/kitti_mono.yaml --depth mono           # no network (better: configs/kitti_mono_triangulation.yaml)
 dataset:
   loader: kitti
 slam:
   depth:
     source: auto  # --depth-weights W: that net; else the shipped net (below); a stereo sequence: its pair; --depth mono: none
-    auto_shipped_net: true  # KITTI 07, five start frames: ATE Sim(3) median 0.164 m (scale 0.99-1.02) against mono's 0.364 m
+    auto_shipped_net: true  # KITTI 07, five start frames: ATE Sim(3) median 0.164 m (scale 0.99-1.02) against mono's 0.316 m (configs/kitti_mono_triangulation.yaml)
     max_depth_m: 40.0
   frontend:
     kf_min_translation_m: 1.5  # the car moves ~1 m a frame: 0.5 m made 128 keyframes of 160 frames (net: ATE Sim(3) 0.392 m); 1.5 m gives 74 (0.339 m on torch, 0.245 m on onnxruntime)

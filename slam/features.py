@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -11,6 +12,9 @@ from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from slam.types import Camera
+
+
+Extractor = Literal["opencv", "orbslam"]
 
 
 class FeatureConfig(BaseModel):
@@ -30,6 +34,22 @@ class FeatureConfig(BaseModel):
     """Bucketing grid columns: keypoints are spread evenly over the image."""
     grid_rows: int = Field(8, ge=1)
     """Bucketing grid rows."""
+    extractor: Extractor = "opencv"
+    """``opencv``: OpenCV's ORB detector (FAST at ``fast_threshold``, the best by Harris score), then the
+    grid bucketing above. ``orbslam``: ORB-SLAM's extractor (``OrbExtractor._detect_orbslam``): FAST per
+    pyramid level, a lower threshold in cells without a corner, each level's share spread over it.
+    KITTI 07 frames 0-159, ``--depth mono --sync``, starts 0-4, ATE Sim(3): 0.338 0.282 0.367 1.910 0.364 m
+    (opencv; start 3 loses tracking in the first turn) against 0.364 0.335 0.308 0.306 0.312 (orbslam),
+    and 0.336 0.316 0.330 0.284 0.309 with ORB-SLAM's triangulation settings as well
+    (``configs/kitti_mono_triangulation.yaml``). Not the default: with the shipped depth network on the
+    same frames 0.162-0.184 m at scale 0.90-0.92 against 0.138-0.176 at 1.00-1.02; on the synthetic room
+    (320 x 240, rendered) monocular initialisation waits until frame 12 instead of 2 and its loop is
+    not closed (the faint corners the lower threshold adds make the two-view motion ambiguous there)."""
+    orbslam_fast_thresholds: tuple[int, int] = (20, 7)
+    """``orbslam``: FAST threshold, and the lower one for cells without a corner (ORB-SLAM's
+    iniThFAST, minThFAST)."""
+    orbslam_cell_px: int = Field(30, ge=8)
+    """``orbslam``: cell size of the threshold fallback, pixels of the level (ORB-SLAM: 30)."""
 
 
 @dataclass
@@ -57,24 +77,109 @@ class Features:
         return self.depth_m > 0
 
 
-class OrbExtractor:
-    """ORB on a pyramid, then grid bucketing so every image region contributes keypoints."""
+_HALF_PATCH = 15
+"""Half the ORB patch (31 px): the intensity-centroid disc's radius, and the border kept free at every level."""
+_EDGE_PX = 19
+"""Keypoints keep this far from each level's edge (ORB's edgeThreshold, as the detector is created below)."""
 
-    def __init__(self, cfg: FeatureConfig):
+
+def _disc_moments() -> np.ndarray:
+    """(961, 2) float32 weights (u, v) over the 31 x 31 patch, zero outside the disc of radius 15."""
+    r = np.arange(-_HALF_PATCH, _HALF_PATCH + 1)
+    u, v = np.meshgrid(r, r)
+    inside = u * u + v * v <= _HALF_PATCH ** 2
+    return np.stack([(u * inside).ravel(), (v * inside).ravel()], 1).astype(np.float32)
+
+
+_DISC = _disc_moments()
+
+
+class OrbExtractor:
+    """ORB on a pyramid, spread over the image: OpenCV's detector plus grid bucketing, or ORB-SLAM's
+    extractor (``FeatureConfig.extractor``; ``method`` overrides it)."""
+
+    def __init__(self, cfg: FeatureConfig, method: Extractor | None = None):
         self.cfg = cfg
+        self.method: Extractor = method or cfg.extractor
         self._orb = cv2.ORB_create(
             nfeatures=cfg.n_features * 3, scaleFactor=cfg.scale_factor, nlevels=cfg.n_levels,
-            edgeThreshold=19, patchSize=31, fastThreshold=cfg.fast_threshold,
+            edgeThreshold=_EDGE_PX, patchSize=2 * _HALF_PATCH + 1, fastThreshold=cfg.fast_threshold,
         )
+        hi, lo = cfg.orbslam_fast_thresholds
+        self._fast_hi = cv2.FastFeatureDetector_create(hi, True)
+        self._fast_lo = cv2.FastFeatureDetector_create(lo, True)
+        # Keypoints per level, decreasing with the level's area (ORB-SLAM's mnFeaturesPerLevel).
+        f = 1.0 / cfg.scale_factor
+        share = cfg.n_features * (1 - f) / (1 - f ** cfg.n_levels) * f ** np.arange(cfg.n_levels)
+        self._per_level = np.round(share).astype(int)
+        self._per_level[-1] = max(cfg.n_features - int(self._per_level[:-1].sum()), 0)
 
     def detect(self, gray: np.ndarray) -> tuple[list, np.ndarray]:
-        """ORB keypoints spread over a grid, with descriptors (K, 32) uint8."""
-        kps = self._orb.detect(gray, None)
-        kps = self._bucket(kps, gray.shape)
+        """ORB keypoints spread over the image, with descriptors (K, 32) uint8."""
+        if self.method == "orbslam":
+            kps = self._detect_orbslam(gray)
+        else:
+            kps = self._bucket(self._orb.detect(gray, None), gray.shape)
         kps, desc = self._orb.compute(gray, kps)
         if desc is None:
             return [], np.zeros((0, 32), np.uint8)
         return list(kps), desc
+
+    def _detect_orbslam(self, gray: np.ndarray) -> list:
+        """ORB-SLAM's keypoints (Mur-Artal et al. 2015, Sec. IV-A): FAST corners on each of the pyramid's
+        levels; in each ``orbslam_cell_px`` cell of a level without a corner at the first threshold,
+        those at the lower one; the level's share of ``n_features`` (decreasing with its area) spread
+        over it: the best corner of each cell of a grid sized for that share first, then the second
+        best, and so on (in place of ORB-SLAM's quadtree, which also keeps one corner per node); the
+        orientation by the intensity centroid over a disc of radius 15 (Rublee et al. 2011), as ORB's.
+        Keypoints are in level-0 pixels with their octave, as OpenCV's ORB gives them, so its
+        ``compute`` finds each on its own level."""
+        cfg = self.cfg
+        h, w = gray.shape[:2]
+        cell = cfg.orbslam_cell_px
+        out: list = []
+        img = gray
+        for level in range(cfg.n_levels):
+            s = cfg.scale_factor ** level
+            if level:
+                # OpenCV's ORB resizes each level from the one before, the same way (its compute uses it).
+                img = cv2.resize(img, (int(round(w / s)), int(round(h / s))), interpolation=cv2.INTER_LINEAR_EXACT)
+            lh, lw = img.shape
+            if lh <= 2 * _EDGE_PX or lw <= 2 * _EDGE_PX or self._per_level[level] <= 0:
+                break
+            pts, resp = self._fast_with_fallback(img, cell)
+            if not len(pts):
+                continue
+            n = int(self._per_level[level])
+            if len(pts) > n:
+                side = max(np.sqrt((lw - 2 * _EDGE_PX) * (lh - 2 * _EDGE_PX) / n), 4.0)
+                cid = (pts[:, 1] // side).astype(np.int64) * (int(lw // side) + 1) + (pts[:, 0] // side).astype(np.int64)
+                keep = np.lexsort((-resp, _rank_in_group(cid, resp)))[:n]
+                pts, resp = pts[keep], resp[keep]
+            ang = _ic_angle(img, pts)
+            out.extend(cv2.KeyPoint(float(x) * s, float(y) * s, 31.0 * s, float(a), float(r), level)
+                       for (x, y), a, r in zip(pts.tolist(), ang.tolist(), resp.tolist()))
+        return out
+
+    def _fast_with_fallback(self, img: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray]:
+        """FAST corners (N, 2) float32 and scores (N,) of one level, ``_EDGE_PX`` from its edges: at the
+        first threshold, plus those at the lower one in cells that have none (ORB-SLAM's minThFAST)."""
+        lh, lw = img.shape
+        inner = np.zeros_like(img)
+        inner[_EDGE_PX:lh - _EDGE_PX, _EDGE_PX:lw - _EDGE_PX] = 255
+        kp = self._fast_hi.detect(img, inner)
+        pts = cv2.KeyPoint.convert(kp).reshape(-1, 2) if kp else np.zeros((0, 2), np.float32)
+        resp = np.fromiter((k.response for k in kp), np.float32, len(kp))
+        rows, cols = -(-lh // cell), -(-lw // cell)
+        empty = np.ones((rows, cols), bool)
+        empty[(pts[:, 1] // cell).astype(int), (pts[:, 0] // cell).astype(int)] = False
+        if empty.any():
+            mask = np.repeat(np.repeat(empty.astype(np.uint8) * 255, cell, 0), cell, 1)[:lh, :lw] & inner
+            kp2 = self._fast_lo.detect(img, mask)
+            if kp2:
+                pts = np.concatenate([pts, cv2.KeyPoint.convert(kp2).reshape(-1, 2)])
+                resp = np.concatenate([resp, np.fromiter((k.response for k in kp2), np.float32, len(kp2))])
+        return pts, resp
 
     def _bucket(self, kps, shape) -> list:
         """Keep the strongest keypoints of each grid cell, then fill the budget with the best rest."""
@@ -87,13 +192,7 @@ class OrbExtractor:
         cell = (np.minimum(pts[:, 1] * cfg.grid_rows // h, cfg.grid_rows - 1) * cfg.grid_cols
                 + np.minimum(pts[:, 0] * cfg.grid_cols // w, cfg.grid_cols - 1)).astype(np.int64)
         per_cell = max(1, cfg.n_features // (cfg.grid_rows * cfg.grid_cols))
-        # Rank of each keypoint inside its cell by response.
-        order = np.lexsort((-resp, cell))
-        sorted_cell = cell[order]
-        first = np.searchsorted(sorted_cell, sorted_cell, side="left")
-        rank = np.empty_like(order)
-        rank[order] = np.arange(len(order)) - first
-        keep = rank < per_cell
+        keep = _rank_in_group(cell, resp) < per_cell
         chosen = np.nonzero(keep)[0]
         if len(chosen) < cfg.n_features:
             rest = np.nonzero(~keep)[0]
@@ -102,6 +201,26 @@ class OrbExtractor:
         elif len(chosen) > cfg.n_features:
             chosen = chosen[np.argsort(-resp[chosen])][: cfg.n_features]
         return [kps[i] for i in chosen]
+
+
+def _rank_in_group(group: np.ndarray, score: np.ndarray) -> np.ndarray:
+    """(N,) rank of each element inside its group by decreasing score (0: the group's best)."""
+    order = np.lexsort((-score, group))
+    sorted_group = group[order]
+    first = np.searchsorted(sorted_group, sorted_group, side="left")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order)) - first
+    return rank
+
+
+def _ic_angle(img: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """ORB's orientation (Rublee et al. 2011, Eq. 1-3): the angle in degrees [0, 360) of the intensity
+    centroid of the disc of radius 15 around each pixel of ``pts`` (N, 2) (all 15 px inside ``img``)."""
+    x = np.rint(pts[:, 0]).astype(np.intp) - _HALF_PATCH
+    y = np.rint(pts[:, 1]).astype(np.intp) - _HALF_PATCH
+    patches = np.lib.stride_tricks.sliding_window_view(img, (2 * _HALF_PATCH + 1,) * 2)[y, x]
+    m = patches.reshape(len(pts), -1).astype(np.float32) @ _DISC
+    return np.degrees(np.arctan2(m[:, 1], m[:, 0])) % 360.0
 
 
 def extract_features(extractor: OrbExtractor, rgb: np.ndarray, depth_m: np.ndarray | None, camera: Camera) -> Features:

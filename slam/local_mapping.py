@@ -66,7 +66,16 @@ class LocalMappingConfig(BaseModel):
     triangulate: bool = True
     """Triangulate new points between covisible keyframes from keypoints without a point."""
     triangulation_neighbors: int = Field(5, ge=1)
-    """Covisible keyframes to triangulate with (ORB-SLAM: 10 stereo, 20 monocular)."""
+    """Covisible keyframes to triangulate with (ORB-SLAM: 10 stereo, 20 monocular). KITTI 07 ``--depth
+    mono`` (starts 0-4): 20 was worse than 5 with OpenCV's extractor (0.430 / 0.396 / 0.393 against 0.341 /
+    0.332 / 0.364 m ATE Sim(3) at starts 0-2) and a little better with ORB-SLAM's (median 0.316 against
+    0.325 m, ratio 0.6), so ``configs/kitti_mono_triangulation.yaml`` sets 20."""
+    triangulation_ratio: float = Field(0.9, gt=0, le=1)
+    """Best / second-best descriptor distance ratio of triangulation's matches (ORB-SLAM2's
+    ``CreateNewMapPoints``: 0.6). KITTI 07 ``--depth mono``, starts 0-4, ATE Sim(3): with OpenCV's
+    extractor 0.338 0.282 0.367 1.910 0.364 m at 0.9 against 0.297 0.268 2.499 0.511 0.350 at 0.6 (two
+    starts lose tracking in the first turn); with ORB-SLAM's (``FeatureConfig.extractor``) 0.364 0.335
+    0.308 0.306 0.312 against 0.328 0.325 0.318 0.323 0.326."""
     min_parallax_deg: float = Field(1.0, gt=0)
     """Triangulated points need at least this ray angle."""
     max_hamming: int = Field(50, ge=1, le=256)
@@ -302,7 +311,7 @@ class LocalMapper:
             for m in knn:
                 if not m or m[0].distance > cfg.max_hamming:
                     continue
-                if len(m) == 2 and m[0].distance >= 0.9 * m[1].distance:
+                if len(m) == 2 and m[0].distance >= cfg.triangulation_ratio * m[1].distance:
                     continue
                 q.append(m[0].queryIdx)
                 tr.append(m[0].trainIdx)

@@ -16,7 +16,7 @@ CONFIGS = ROOT / "configs"
 DATA = shared_dir() / "data"
 NOT_RUN_PRESETS = {"camera_example.yaml"}  # a camera file; train_*.yaml are training configs
 PRESETS = sorted(p.name for p in CONFIGS.glob("*.yaml") if p.name not in NOT_RUN_PRESETS and not p.name.startswith("train_"))
-KINDS = {"kitti_stereo.yaml": "kitti", "kitti_mono.yaml": "kitti", "tum_rgbd.yaml": "tum",
+KINDS = {"kitti_stereo.yaml": "kitti", "kitti_mono.yaml": "kitti", "kitti_mono_triangulation.yaml": "kitti", "tum_rgbd.yaml": "tum",
          "euroc_stereo.yaml": "euroc", "nyu.yaml": "nyu", "folder.yaml": "folder"}
 
 
@@ -67,6 +67,18 @@ def test_euroc_stereo_preset_tracks_real_frames(tmp_path):
         pytest.skip(f"{root} absent")
     r = _tiny_run(tmp_path, "euroc_stereo.yaml", root, 8)
     assert r["summary"].n_lost == 0 and "max_depth_m: 10.0" in r["config"]
+
+
+def test_kitti_mono_triangulation_preset_initialises_and_tracks_real_frames(tmp_path):
+    root = DATA / "kitti_odometry_07_f0000-0159"
+    if not root.is_dir():
+        pytest.skip(f"{root} absent")
+    r = _tiny_run(tmp_path, "kitti_mono_triangulation.yaml", root, 20, sequence="07")
+    m = r["summary"].metrics
+    assert "extractor: orbslam" in r["config"] and m["depth_source"] == "mono"
+    # KITTI 07 from frame 0 initialises on frame 4 (README); every later frame tracked.
+    assert m["init_frame"] <= 6 and r["summary"].n_lost == 0
+    assert m["trajectory"]["n_matched"] == 20 - m["frames_before_init"]
 
 
 @pytest.fixture(scope="module")
