@@ -105,9 +105,7 @@ class OrbExtractor:
             nfeatures=cfg.n_features * 3, scaleFactor=cfg.scale_factor, nlevels=cfg.n_levels,
             edgeThreshold=_EDGE_PX, patchSize=2 * _HALF_PATCH + 1, fastThreshold=cfg.fast_threshold,
         )
-        hi, lo = cfg.orbslam_fast_thresholds
-        self._fast_hi = cv2.FastFeatureDetector_create(hi, True)
-        self._fast_lo = cv2.FastFeatureDetector_create(lo, True)
+        self._fast_lo = cv2.FastFeatureDetector_create(cfg.orbslam_fast_thresholds[1], True)
         # Keypoints per level, decreasing with the level's area (ORB-SLAM's mnFeaturesPerLevel).
         f = 1.0 / cfg.scale_factor
         share = cfg.n_features * (1 - f) / (1 - f ** cfg.n_levels) * f ** np.arange(cfg.n_levels)
@@ -162,24 +160,26 @@ class OrbExtractor:
         return out
 
     def _fast_with_fallback(self, img: np.ndarray, cell: int) -> tuple[np.ndarray, np.ndarray]:
-        """FAST corners (N, 2) float32 and scores (N,) of one level, ``_EDGE_PX`` from its edges: at the
-        first threshold, plus those at the lower one in cells that have none (ORB-SLAM's minThFAST)."""
+        """FAST corners (N, 2) float32 and scores (N,) of one level, ``_EDGE_PX`` from its edges: those
+        scoring at least the first threshold, plus those of the lower one in cells that have none
+        (ORB-SLAM's iniThFAST / minThFAST). One detection at the lower threshold gives both: a FAST score
+        does not depend on the threshold, and non-maximum suppression keeps a corner only against a
+        neighbour that scores higher, so the corners scoring at least the first threshold are the ones
+        a detection at that threshold gives."""
         lh, lw = img.shape
         inner = np.zeros_like(img)
         inner[_EDGE_PX:lh - _EDGE_PX, _EDGE_PX:lw - _EDGE_PX] = 255
-        kp = self._fast_hi.detect(img, inner)
-        pts = cv2.KeyPoint.convert(kp).reshape(-1, 2) if kp else np.zeros((0, 2), np.float32)
+        kp = self._fast_lo.detect(img, inner)
+        if not kp:
+            return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
+        pts = cv2.KeyPoint.convert(kp).reshape(-1, 2)
         resp = np.fromiter((k.response for k in kp), np.float32, len(kp))
-        rows, cols = -(-lh // cell), -(-lw // cell)
-        empty = np.ones((rows, cols), bool)
-        empty[(pts[:, 1] // cell).astype(int), (pts[:, 0] // cell).astype(int)] = False
-        if empty.any():
-            mask = np.repeat(np.repeat(empty.astype(np.uint8) * 255, cell, 0), cell, 1)[:lh, :lw] & inner
-            kp2 = self._fast_lo.detect(img, mask)
-            if kp2:
-                pts = np.concatenate([pts, cv2.KeyPoint.convert(kp2).reshape(-1, 2)])
-                resp = np.concatenate([resp, np.fromiter((k.response for k in kp2), np.float32, len(kp2))])
-        return pts, resp
+        cid = (pts[:, 1] // cell).astype(np.int64) * (lw // cell + 1) + (pts[:, 0] // cell).astype(np.int64)
+        hi = resp >= self.cfg.orbslam_fast_thresholds[0]
+        cell_has_hi = np.zeros(int(cid.max()) + 1, bool)
+        cell_has_hi[cid[hi]] = True
+        keep = hi | ~cell_has_hi[cid]
+        return pts[keep], resp[keep]
 
     def _bucket(self, kps, shape) -> list:
         """Keep the strongest keypoints of each grid cell, then fill the budget with the best rest."""
