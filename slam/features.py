@@ -8,7 +8,7 @@ from typing import Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 from scipy.spatial import cKDTree
 
 from slam.types import Camera
@@ -51,6 +51,13 @@ class FeatureConfig(BaseModel):
     orbslam_cell_px: int = Field(30, ge=8)
     """``orbslam``: cell size of the threshold fallback, pixels of the level (ORB-SLAM: 30)."""
 
+    @field_validator("orbslam_fast_thresholds")
+    @classmethod
+    def _thresholds_decrease(cls, v: tuple[int, int]) -> tuple[int, int]:
+        if not 1 <= v[1] <= v[0]:
+            raise ValueError(f"expected (threshold, lower threshold) with 1 <= lower <= threshold, got {v}")
+        return v
+
 
 @dataclass
 class Features:
@@ -78,7 +85,7 @@ class Features:
 
 
 _HALF_PATCH = 15
-"""Half the ORB patch (31 px): the intensity-centroid disc's radius, and the border kept free at every level."""
+"""Half the ORB patch (31 px): the radius of the intensity centroid's disc."""
 _EDGE_PX = 19
 """Keypoints keep this far from each level's edge (ORB's edgeThreshold, as the detector is created below)."""
 

@@ -67,3 +67,11 @@ def test_descriptors_match_across_an_in_plane_rotation(method):
         good += np.hypot(u - (h - 1 - y), v - x) < 3.0
     assert len(matches) > 100
     assert good > 0.6 * len(matches)
+
+
+def test_orbslam_thresholds_must_decrease():
+    from pydantic import ValidationError
+
+    with pytest.raises(ValidationError, match="lower <= threshold"):
+        FeatureConfig(orbslam_fast_thresholds=(7, 20))
+    assert FeatureConfig(orbslam_fast_thresholds=(12, 12)).orbslam_fast_thresholds == (12, 12)
