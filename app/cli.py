@@ -162,7 +162,7 @@ def run(
     path: Optional[Path] = typer.Argument(None, help="Dataset path."),
     sequence: Optional[str] = typer.Option(None, "--sequence", "-s", help="Sequence (KITTI: 00..21)."),
     depth: Optional[DepthChoice] = typer.Option(None, "--depth", help="Depth source: auto (default: the network when weights are given, else sensor, else stereo, else mono), sensor, stereo, net (without --depth-weights: the shipped weights/depth_mobilenet_kitti.pth) or mono (no depth: two-view initialisation, triangulation)."),
-    depth_weights: Optional[Path] = typer.Option(None, "--depth-weights", help="Depth network weights (--depth net; default: the shipped weights/depth_mobilenet_kitti.pth)."),
+    depth_weights: Optional[Path] = typer.Option(None, "--depth-weights", help="Depth network weights: the run uses this network, whatever the preset's depth source (--depth net without them: the shipped weights/depth_mobilenet_kitti.pth)."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config overriding the defaults."),
     n_frames: Optional[int] = typer.Option(None, "--n-frames", "-n", help="Process at most this many frames."),
     start: Optional[int] = typer.Option(None, "--start", help="First frame index."),
@@ -194,7 +194,13 @@ def run(
         if depth is not None:
             over["slam"]["depth"]["source"] = depth.value
         if depth_weights is not None:
+            if depth is not None and depth.value not in ("auto", "net"):
+                from slam.errors import ConfigError
+                raise ConfigError(f"--depth-weights {depth_weights}: a depth network, but --depth {depth.value} uses none; "
+                                  "expected --depth net (or auto, or no --depth)")
             over["slam"]["depth"]["weights"] = str(depth_weights)
+            # Weights mean the network, also over a preset that names another source (configs/kitti_mono_triangulation.yaml: mono).
+            over["slam"]["depth"].setdefault("source", "net")
     if out_dir is not None:
         over["output"] = {"out_dir": str(out_dir)}
     if map_ is not None or localize:

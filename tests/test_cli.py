@@ -132,3 +132,21 @@ def test_stereo_on_mono_dataset_is_an_error(shared_data):
     if not root.exists():
         pytest.skip(f"{root} absent")
     _one_line_error(cli("run", "kitti", root, "-s", "07", "--depth", "stereo", "--no-progress"), "stereo")
+
+
+def test_depth_weights_with_a_source_that_uses_none_is_an_error(tmp_path):
+    _one_line_error(cli("run", "synthetic", "--depth", "stereo", "--depth-weights", tmp_path / "w.pth", "--no-progress"),
+                    "--depth-weights", "--depth stereo uses none")
+
+
+def test_depth_weights_over_a_mono_preset_run_the_network(shared_data, tmp_path):
+    """configs/kitti_mono_triangulation.yaml says mono; --depth-weights makes the run use that network."""
+    root = shared_data / "kitti_odometry_07_f0000-0159"
+    if not root.exists():
+        pytest.skip(f"{root} absent")
+    weights = Path(__file__).resolve().parents[1] / "weights" / "depth_mobilenet_kitti.pth"
+    r = cli("run", "kitti", root, "-s", "07", "-c", Path(__file__).resolve().parents[1] / "configs" / "kitti_mono_triangulation.yaml",
+            "--depth-weights", weights, "-n", "3", "--sync", "-o", tmp_path / "out", "--no-progress")
+    assert r.returncode == 0, r.stderr
+    m = json.loads(next((tmp_path / "out").glob("kitti-07/2*/metrics.json")).read_text())
+    assert m["depth_source"] == "net" and m["depth_weights"].endswith("depth_mobilenet_kitti.pth")
