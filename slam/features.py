@@ -103,11 +103,10 @@ _DISC = _disc_moments()
 
 class OrbExtractor:
     """ORB on a pyramid, spread over the image: OpenCV's detector plus grid bucketing, or ORB-SLAM's
-    extractor (``FeatureConfig.extractor``; ``method`` overrides it)."""
+    extractor (``FeatureConfig.extractor``)."""
 
-    def __init__(self, cfg: FeatureConfig, method: Extractor | None = None):
+    def __init__(self, cfg: FeatureConfig):
         self.cfg = cfg
-        self.method: Extractor = method or cfg.extractor
         self._orb = cv2.ORB_create(
             nfeatures=cfg.n_features * 3, scaleFactor=cfg.scale_factor, nlevels=cfg.n_levels,
             edgeThreshold=_EDGE_PX, patchSize=2 * _HALF_PATCH + 1, fastThreshold=cfg.fast_threshold,
@@ -121,7 +120,7 @@ class OrbExtractor:
 
     def detect(self, gray: np.ndarray) -> tuple[list, np.ndarray]:
         """ORB keypoints spread over the image, with descriptors (K, 32) uint8."""
-        if self.method == "orbslam":
+        if self.cfg.extractor == "orbslam":
             kps = self._detect_orbslam(gray)
         else:
             kps = self._bucket(self._orb.detect(gray, None), gray.shape)

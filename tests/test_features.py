@@ -22,9 +22,8 @@ def _two_contrast_image(seed: int = 0) -> np.ndarray:
 
 def test_orbslam_extractor_fills_low_contrast_cells_and_splits_levels():
     img = _two_contrast_image()
-    cfg = FeatureConfig(n_features=1000)
-    kp_cv, desc_cv = OrbExtractor(cfg, "opencv").detect(img)
-    kp_os, desc_os = OrbExtractor(cfg, "orbslam").detect(img)
+    kp_cv, desc_cv = OrbExtractor(FeatureConfig(n_features=1000, extractor="opencv")).detect(img)
+    kp_os, desc_os = OrbExtractor(FeatureConfig(n_features=1000, extractor="orbslam")).detect(img)
     assert 0 < len(kp_os) <= 1000 and desc_os.shape == (len(kp_os), 32)
     right = lambda kps: sum(k.pt[0] > 340 for k in kps)
     # The lower FAST threshold finds the faint half; OpenCV's single threshold (12) hardly does.
@@ -55,7 +54,7 @@ def test_descriptors_match_across_an_in_plane_rotation(method):
     90-degree rotation land where the rotation puts them."""
     img = _two_contrast_image(2)[:, :320]  # the strong half: both extractors find corners there
     rot = cv2.rotate(img, cv2.ROTATE_90_CLOCKWISE)
-    ex = OrbExtractor(FeatureConfig(n_features=500), method)
+    ex = OrbExtractor(FeatureConfig(n_features=500, extractor=method))
     k1, d1 = ex.detect(img)
     k2, d2 = ex.detect(rot)
     matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(d1, d2)
