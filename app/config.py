@@ -131,7 +131,7 @@ class RunConfig(BaseModel):
     pipeline's own threads already fill the cores, and an idle OpenBLAS thread spins: on KITTI 06
     stereo (2 cores) one BLAS thread gave 9.9 fps against 8.5-8.7 with two."""
     opencv_threads: int | None = Field(None, ge=1)
-    """OpenCV's threads during a run (SGBM, the DNN detector, ORB). None: one in concurrent mode,
+    """OpenCV's threads during a run (SGBM, ORB). None: one in concurrent mode,
     where the pipeline's threads fill the cores (KITTI 06 stereo: 9.6 / 10.0 fps against 8.9 / 9.2
     with OpenCV on both cores; KITTI 07 unchanged), OpenCV's default in ``--sync``."""
     backend: BackendConfig = BackendConfig()

@@ -51,7 +51,7 @@ class DetectorConfig(BaseModel):
     classes: list[str] | str | None = None
     """Class filter: names and presets (``coco``, ``voc``, ``indoor5``) in any known spelling; None = all."""
     options: dict = Field(default_factory=dict)
-    """Detector-specific options (``min_size`` for Faster R-CNN, ``nms_iou`` for the ONNX models)."""
+    """Detector-specific options (``min_size`` for Faster R-CNN, ``nms_iou`` and ``num_threads`` for the ONNX models)."""
 
 
 def registry_weights(name: str) -> Path:

@@ -1,4 +1,4 @@
-"""Small COCO detectors in ONNX, run by OpenCV's DNN module: YOLOX-Nano and FastestDet.
+"""Small COCO detectors in ONNX, run by onnxruntime: YOLOX-Nano and FastestDet.
 
 Each model keeps its own pre- and post-processing (``../shared/weights/*/SOURCE.txt``):
 
@@ -11,8 +11,11 @@ Each model keeps its own pre- and post-processing (``../shared/weights/*/SOURCE.
   (1, 85, 22, 22): objectness (sigmoid), (x, y) offsets (tanh, in cells), (w, h) (sigmoid, fraction
   of the image) and 80 class probabilities (softmax); score = obj^0.6 * cls^0.4 of the best class.
 
-Both then keep detections above the score floor and run per-class NMS (IoU 0.45). onnxruntime is
-not needed; ``cv2.dnn.readNetFromONNX`` runs both models.
+Both then keep detections above the score floor and run per-class NMS (IoU 0.45). The networks run
+in onnxruntime (the depth network's runtime too), on one thread by default: beside the tracker that is
+what a keyframe listener gets. On this 2-core CPU, one thread, a forward pass took 22.4 ms (YOLOX-Nano)
+and 7.2 ms (FastestDet) against 31.9 and 13.4 ms in OpenCV's DNN module, outputs equal to 1e-4; with two
+threads 18.7 / 4.9 against 22.8 / 7.8 ms.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import onnxruntime as ort
 
 from slam.detection import Detections
 from slam.errors import DetectorError
@@ -43,16 +47,20 @@ class OnnxDetector:
     names_file = ""
 
     def __init__(self, weights: str | Path, score_floor: float = 0.05, classes: list[str] | None = None,
-                 nms_iou: float = 0.45, max_detections: int = 100):
+                 nms_iou: float = 0.45, max_detections: int = 100, num_threads: int = 1):
         path = Path(weights)
         if path.is_dir():
             path = path / self.file_name
         if not path.is_file():
             raise DetectorError(f"{self.name}: model file {path} not found (expected {self.file_name})")
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads, opts.inter_op_num_threads = int(num_threads), 1
+        opts.log_severity_level = 3
         try:
-            self.net = cv2.dnn.readNetFromONNX(str(path))
-        except cv2.error as e:
-            raise DetectorError(f"{self.name}: OpenCV DNN cannot read {path}: {str(e).strip().splitlines()[-1]}") from None
+            self.session = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+        except Exception as e:  # noqa: BLE001 (onnxruntime raises its own types for a bad file)
+            raise DetectorError(f"{self.name}: onnxruntime cannot read {path}: {str(e).strip().splitlines()[-1]}") from None
+        self._input = self.session.get_inputs()[0].name
         names_path = path.parent / self.names_file
         self.class_names = read_class_names(names_path) if names_path.is_file() else list(COCO_CLASSES)
         if len(self.class_names) != 80:
@@ -62,8 +70,7 @@ class OnnxDetector:
         self._wanted = None if classes is None else np.array([n in set(classes) for n in self.class_names])
 
     def _forward(self, blob: np.ndarray) -> np.ndarray:
-        self.net.setInput(blob)
-        return self.net.forward()
+        return self.session.run(None, {self._input: blob})[0]
 
     def _finish(self, boxes: np.ndarray, scores: np.ndarray, cls: np.ndarray, w: int, h: int) -> Detections:
         """Clip, filter by floor and classes, per-class NMS. boxes (N, 4) xyxy pixels of the input image."""

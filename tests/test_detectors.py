@@ -203,3 +203,13 @@ def test_fine_tuning_two_stage_smoke(tmp_path, caplog):
     # Resume from the last checkpoint: nothing left to do, the result keeps the best mAP.
     again = train_detector(cfg.model_copy(update={"resume": str(res.last_path)}))
     assert again.losses == [] and again.best_map == pytest.approx(res.best_map)
+
+
+def test_an_unreadable_onnx_model_is_a_one_line_error(tmp_path):
+    from nets.detector_onnx import YoloxNano
+
+    bad = tmp_path / "yolox_nano.onnx"
+    bad.write_bytes(b"not a model")
+    with pytest.raises(DetectorError, match=r"yolox_nano: onnxruntime cannot read .*yolox_nano\.onnx") as e:
+        YoloxNano(tmp_path)
+    assert "\n" not in str(e.value)
