@@ -7,7 +7,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from rich.console import Console
+from app.console import rich_console
 from rich.table import Table
 
 from app.config import load_config
@@ -71,7 +71,7 @@ def bench_tracking(path: Path, sequence: str, n_frames: int, depth: str, weights
     t.add_row("ORB extraction + one descriptor match", f"{ref:.2f}")
     t.add_row("ratio (target <= 2)", f"{tracking / ref:.2f}")
     t.add_row(f"local BA per keyframe, median ({len(fe.keyframes)} keyframes; inside 'mapping')", f"{np.median(ba):.2f}")
-    Console().print(t)
+    rich_console().print(t)
     return out
 
 
@@ -120,7 +120,7 @@ def bench_frontend(path: Path, sequence: str, ba: bool = True) -> dict:
                      "path_length_ratio": length, "rel_trans_10m_percent": r10["rmse"] if r10 else None, "end_err_m": end, "tracked": tracked}
         tab.add_row(name, f"{tracked}/{len(P)}", f"{m['ate_se3']['rmse']:.4f}", f"{m['ate_sim3']['rmse']:.4f}", f"{m['ate_sim3']['scale']:.4f}", f"{length:.4f}",
                     f"{r10['rmse']:.3f}" if r10 else "-", f"{end:.3f}")
-    Console().print(tab)
+    rich_console().print(tab)
     mapper = fe.mapper
     ba_ms = np.array(mapper.ba_ms) if mapper.ba_ms else np.zeros(1)
     ba_cpu = np.array(mapper.ba_cpu_ms) if mapper.ba_cpu_ms else np.zeros(1)
@@ -128,7 +128,7 @@ def bench_frontend(path: Path, sequence: str, ba: bool = True) -> dict:
                    "culled_keyframes": mapper.n_culled_keyframes, "ba_ms_median": float(np.median(ba_ms)),
                    "ba_ms_p90": float(np.percentile(ba_ms, 90)), "ba_cpu_ms_median": float(np.median(ba_cpu)),
                    "map_points": fe.map.n_alive}
-    Console().print(f"keyframes {len(fe.keyframes)} (culled {mapper.n_culled_keyframes}), map points {fe.map.n_alive}, "
+    rich_console().print(f"keyframes {len(fe.keyframes)} (culled {mapper.n_culled_keyframes}), map points {fe.map.n_alive}, "
                     f"tracking+mapping {np.median(ms):.0f} ms/frame median, local BA {np.median(ba_ms):.0f} ms wall "
                     f"({np.percentile(ba_ms, 90):.0f} ms p90), {np.median(ba_cpu):.0f} ms CPU, median per keyframe")
     return out
@@ -204,5 +204,5 @@ def bench_mapping(n_frames: int = 150) -> dict:
         out[name] = {"no_ba": off, "ba": on, "gain": off[metric] / max(on[metric], 1e-12)}
         tab.add_row(name, metric, f"{off[metric]:.4f}", f"{on[metric]:.4f}", f"{out[name]['gain']:.2f}x",
                     f"{on['ba_ms_median']:.0f}", f"{on['keyframes']} ({on['culled_keyframes']})")
-    Console().print(tab)
+    rich_console().print(tab)
     return out

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 import threadpoolctl
-from rich.console import Console
+from app.console import rich_console
 from rich.table import Table
 
 from slam.bundle_adjustment import BAProblem, BundleAdjustmentConfig, bundle_adjust
@@ -99,7 +99,7 @@ def _max_pose_diff(a: dict[int, np.ndarray], b: dict[int, np.ndarray]) -> float:
 
 def bench_ba(sizes: tuple[int, ...] = (5, 15, 25), repeats: int = 5) -> dict:
     """Print and return the figures of the module docstring for windows of ``sizes`` free keyframes."""
-    console = Console()
+    console = rich_console()
     tab = Table(title="local BA: gtsam against the numpy Schur solver, the same problem, 2 + 1 iterations (ms: median of repeats)")
     for c in ("free kf", "points", "obs", "gtsam ms", "schur ms", "x", "pose diff m", "chi2 gtsam / schur"):
         tab.add_column(c, no_wrap=True)

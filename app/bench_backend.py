@@ -11,7 +11,7 @@ import math
 import time
 
 import numpy as np
-from rich.console import Console
+from app.console import rich_console
 from rich.table import Table
 
 
@@ -136,5 +136,5 @@ def bench_backend(n_keyframes: int = 5000, n_loops: int = 100, repeats: int = 20
             t.add_row(f"verification {mode} ({v['inliers']} inliers, {verif['keypoints']} keypoints), wall min / median",
                       f"{v['wall_min_ms']:.1f} / {v['wall_median_ms']:.1f}", "< 30")
             t.add_row(f"verification {mode}, CPU (all threads)", f"{v['cpu_min_ms']:.1f}", "")
-        Console().print(t)
+        rich_console().print(t)
     return {"graph": graph, "verification": verif}

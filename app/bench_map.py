@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from rich.console import Console
+from app.console import rich_console
 from rich.table import Table
 
 from app.config import load_config
@@ -87,5 +87,5 @@ def bench_map(path: Path, sequence: str = "06", starts: tuple[int, ...] = (20, 3
         t.add_row(f"--localize from {r['start']}: ATE SE(3)", f"{r['ate_localize_m']:.4f} m vs mapping {r['ate_mapping_same_frames_m']:.4f} m "
                   f"on the same frames ({100 * (r['ratio'] - 1):+.1f} %)")
         t.add_row(f"--localize from {r['start']}: keyframes after", str(r["keyframes_after"]))
-    Console().print(t)
+    rich_console().print(t)
     return res

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from rich.console import Console
+from app.console import rich_console
 from rich.table import Table
 
 from app.config import load_config
@@ -154,11 +154,11 @@ def _print(results: dict) -> None:
             t.add_row(case, mode, str(r["frames"]), str(r["keyframes"]), f"{r['fps']:.1f}", f"{r['frame_ms_mean']:.0f}",
                       f"{r['p50_ms']:.0f}", f"{r['p99_ms']:.0f}", f"{res['floor_ms']:.1f}", f"{r['ratio_to_floor']:.1f}",
                       "-" if ate is None else f"{ate:.4f}", "" if change is None else f"{100 * change:+.1f} %", worker)
-    Console().print(t)
+    rich_console().print(t)
     for case, res in results.items():
         r = res["concurrent"]
         if "p99_growth" in r:
-            Console().print(f"{case}: p99 frame time frames 500-1500 {r['p99_ms_frames_500_1500']:.0f} ms, last 1000 "
+            rich_console().print(f"{case}: p99 frame time frames 500-1500 {r['p99_ms_frames_500_1500']:.0f} ms, last 1000 "
                             f"{r['p99_ms_last_1000']:.0f} ms (x{r['p99_growth']:.2f}); slowest keyframe task first 25 "
                             f"{r.get('slowest_keyframe_ms_first_25', float('nan')):.0f} ms, last 25 "
                             f"{r.get('slowest_keyframe_ms_last_25', float('nan')):.0f} ms; peak RSS {r['peak_rss_mb']:.0f} MB")

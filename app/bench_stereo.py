@@ -23,7 +23,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from rich.console import Console
+from app.console import rich_console
 from rich.table import Table
 
 from app.config import load_config
@@ -141,7 +141,7 @@ def bench_stereo(path: Path, sequence: str, gaps: tuple[int, ...] = (1, 3), spli
     sgbm = StereoDepth(preset.depth, ds.camera)
     sparse = SparseStereo(ds.camera, preset.frontend.features, SparseStereoConfig(), preset.depth.min_depth_m, preset.depth.max_depth_m)
     features = preset.frontend.features.model_copy(update={"n_features": 2000})  # more points: steadier PnP scales
-    console = Console()
+    console = rich_console()
 
     errs = subpixel_errors(cv2.cvtColor(ds[0].rgb, cv2.COLOR_RGB2GRAY), ds.camera, sgbm, sparse, features)
     console.print(f"disparity error (px) on synthetic shifts of {ds.description} frame 0: right = left shifted by d = 20, 20.125 .. 21.875 px")

@@ -68,7 +68,7 @@ def _parse_options(opts: list[str]) -> dict:
 
 
 def _print_summary(summary) -> None:
-    from rich.console import Console
+    from app.console import rich_console
     from rich.table import Table
 
     t = Table(title="semslam run" + ("" if summary.status == "finished" else f" ({summary.status})"), show_header=False)
@@ -114,7 +114,7 @@ def _print_summary(summary) -> None:
     ms = summary.timings_ms
     if ms:
         t.add_row("ms per frame", "  ".join(f"{k} {v:.1f}" for k, v in ms.items() if v >= 0.05))
-    Console().print(t)
+    rich_console().print(t)
 
 
 def _run_with_viewer(cfg, progress: bool, viz: bool, rrd: Optional[Path], serve: bool):
@@ -300,7 +300,7 @@ def eval_cmd(
     """Evaluate a trajectory against a reference, like evo: ATE (SE(3), Sim(3) or none), RPE, KITTI drift."""
     import json
 
-    from rich.console import Console
+    from app.console import rich_console
     from rich.table import Table
 
     from app.results import read_status
@@ -348,7 +348,7 @@ def eval_cmd(
             t.add_row(f"{key} ({', '.join(str(int(x)) for x in d['lengths_m'])} m)",
                       f"t_rel {d['t_rel_percent']:.3f} %  r_rel {d['r_rel_deg_per_100m']:.3f} deg/100m")
     t.add_row("path length (gt)", f"{m['path_length_m']:.3f} m")
-    Console().print(t)
+    rich_console().print(t)
     if json_out is not None:
         typer.echo(f"metrics: {json_out}")
     if plot:
@@ -710,7 +710,7 @@ def eval_loops_cmd(
     variants = (*ALL_VARIANTS, GEM_VARIANT, BOW_VARIANT) if bow else (*ALL_VARIANTS, GEM_VARIANT)
     rep = eval_loops(dataset_dir, variants, backbone=backbone, layer=layer, out_dir=out_dir, min_gap=min_gap,
                      checkpoint=str(checkpoint) if checkpoint else None, bow_vocabulary=bow_vocabulary)
-    from rich.console import Console
+    from app.console import rich_console
     from rich.table import Table
 
     table = Table(title=f"loop detection: {dataset_dir} ({rep['n_candidates']} pairs with i - j > {min_gap}, "
@@ -720,7 +720,7 @@ def eval_loops_cmd(
     for name, r in rep["variants"].items():
         label = f"{name} (SLAM default)" if name == BOW_VARIANT else name
         table.add_row(label, f"{r['ap']:.3f}", f"{r['max_recall_at_p100']:.3f}")
-    Console().print(table)
+    rich_console().print(table)
     typer.echo(f"PR curves and report: {out_dir}")
 
 
