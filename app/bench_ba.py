@@ -105,7 +105,7 @@ def bench_ba(sizes: tuple[int, ...] = (5, 15, 25), repeats: int = 5) -> dict:
         tab.add_column(c, no_wrap=True)
     out = {}
     cfg = BundleAdjustmentConfig(iterations=2, refine_iterations=1)
-    with threadpoolctl.threadpool_limits(1, user_api="blas"):  # as in a run (RunConfig.blas_threads, the BA process)
+    with threadpoolctl.threadpool_limits(1, user_api="blas"):  # as in a run (RunConfig.blas_threads)
         for n in sizes:
             out[n] = _one_size(n, repeats, cfg, tab)
     console.print(tab)

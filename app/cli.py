@@ -174,7 +174,7 @@ def run(
     serve: bool = typer.Option(False, "--serve", help=SERVE_HELP),
     map_: Optional[Path] = typer.Option(None, "--map", help="Start from this saved map (map.npz or its results folder) and keep mapping it."),
     localize: bool = typer.Option(False, "--localize", help="With --map: localisation only (no new keyframes or points)."),
-    sync: bool = typer.Option(False, "--sync", help="Run tracking, local mapping, the semantic map and loop closing in order on one thread (deterministic; default: local mapping and the keyframe listeners on worker threads, local BA in a child process)."),
+    sync: bool = typer.Option(False, "--sync", help="Run tracking, local mapping, the semantic map and loop closing in order on one thread (deterministic; default: local mapping, with local BA, and the keyframe listeners on worker threads)."),
 ) -> None:
     """Run SLAM on a dataset and write a results folder (with its map.npz)."""
     from app.config import load_config
@@ -219,7 +219,7 @@ def demo(
     viz: bool = typer.Option(False, "--viz/--no-viz", help=VIZ_HELP),
     rrd: Optional[Path] = typer.Option(None, "--rrd", help=RRD_HELP),
     serve: bool = typer.Option(False, "--serve", help=SERVE_HELP),
-    sync: bool = typer.Option(False, "--sync", help="Run tracking, local mapping, the semantic map and loop closing in order on one thread (deterministic; default: local mapping and the keyframe listeners on worker threads, local BA in a child process)."),
+    sync: bool = typer.Option(False, "--sync", help="Run tracking, local mapping, the semantic map and loop closing in order on one thread (deterministic; default: local mapping, with local BA, and the keyframe listeners on worker threads)."),
 ) -> None:
     """The whole pipeline on the built-in synthetic room loop (sensor depth = exact synthetic depth)."""
     from app.config import load_config

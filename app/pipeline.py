@@ -441,7 +441,7 @@ class Pipeline:
 
     def _stop_workers(self, error: BaseException | None) -> BaseException | None:
         """Concurrent mode: let the keyframe worker finish every queued keyframe (a Ctrl-C too: the
-        keyframes tracked so far are mapped and written), then stop it and the BA process."""
+        keyframes tracked so far are mapped and written), then stop it (and the BA process, if any)."""
         try:
             self.system.close()
         except Exception as e:  # noqa: BLE001 (the worker's error: the run crashed)

@@ -12,10 +12,13 @@ twice). The layout is therefore:
   (observations, triangulation, fusion, culling), then the keyframe listeners (semantic map,
   pose graph and loop closing), in keyframe order, under the map lock; a listener's lock-free
   part (the detector's forward pass) runs without it;
-- local bundle adjustment in a separate process (``BundleAdjustProcess``): the problem (numpy
-  arrays) goes to the process, the map lock is released while it solves, and the result is
+- local bundle adjustment on the local-mapping thread with the map lock released, the result
   written back under the lock if nothing invalidated it meanwhile (a loop correction; points
-  culled or fused are skipped), as ORB-SLAM's local BA races the tracker;
+  culled or fused are skipped). The tracker waits for each keyframe's mapping by default, so the
+  solve holds the GIL only against the listeners and the prefetch thread. With
+  ``SlamConfig.track_during_ba`` the tracker runs beside the solve (as ORB-SLAM's tracking races
+  its local BA), and the solve goes to a separate process (``BundleAdjustProcess``): the problem
+  (numpy arrays) over a pipe;
 - frame loading and stateless depth (``Prefetcher``) one frame ahead in a thread.
 
 A full queue blocks the tracker (back-pressure): no keyframe is ever dropped, and the time the
@@ -176,8 +179,9 @@ class KeyframeWorker:
 
 
 class BundleAdjustProcess:
-    """Local BA solved in one persistent child process (gtsam holds the GIL through a solve, and the numpy
-    solver through its many small steps, so a thread would stall tracking).
+    """Local BA solved in one persistent child process, for ``track_during_ba``, where tracking runs
+    beside the solve (gtsam holds the GIL through a solve, and the numpy solver through its many small
+    steps, so a thread would stall tracking).
 
     ``solve(pb, K, baseline_m, cfg)`` has ``slam.bundle_adjustment.bundle_adjust``'s signature;
     the problem and the result are numpy arrays, a few hundred kB to pickle per keyframe. The child

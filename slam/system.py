@@ -5,7 +5,8 @@
 ``(keyframe, frame, depth_m)`` after the keyframe's local mapping. In sync mode that is right
 after the keyframe is created, on the caller's thread; in concurrent mode
 (``SlamConfig.concurrent``, ``slam.concurrency``) local mapping and the listeners run on a keyframe
-worker thread while tracking goes on, local BA in a child process. No I/O and no viewer here.
+worker thread while tracking goes on (local BA in a child process with ``track_during_ba``). No I/O
+and no viewer here.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from typing import Any, Callable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from slam.bundle_adjustment import bundle_adjust
 from slam.concurrency import BundleAdjustProcess, KeyframeWorker, MapLock
 
 from slam.depth import DepthConfig, DepthPredictor, DepthSource, build_depth_source
@@ -45,7 +47,7 @@ class SlamConfig(BaseModel):
     """Relocalisation against every keyframe (place recognition + PnP RANSAC) of lost frames and of
     the first frame on a loaded map."""
     concurrent: bool = False
-    """Local mapping and the keyframe listeners on a worker thread, local BA in a child process
+    """Local mapping (local BA included) and the keyframe listeners on worker threads
     (``slam.concurrency``); False (``--sync``) runs everything in order on the caller's thread,
     deterministic. ``semslam run`` defaults to True."""
     queue_keyframes: int = Field(2, ge=1)
@@ -128,8 +130,11 @@ class SlamSystem:
             if self.track_during_ba:
                 self.frontend.before_keyframe = self._wait_for_ba
             if cfg.frontend.mapping.ba.enabled:
-                self._ba_process = BundleAdjustProcess()
                 self.frontend.mapper.solve = self._solve_released
+                if self.track_during_ba:
+                    # The tracker runs beside the solve only here: BA's many small numpy steps (and
+                    # gtsam's solve) hold the GIL, so it goes to a child process.
+                    self._ba_process = BundleAdjustProcess()
 
     def add_keyframe_listener(self, fn: KeyframeListener, prepare: Prepare | None = None) -> None:
         """Call ``fn(keyframe, frame, depth_m)`` after each new keyframe (depth_m None in monocular mode).
@@ -251,12 +256,20 @@ class SlamSystem:
         return True
 
     def _solve_released(self, *args):
-        """Local BA in the child process, the map lock released meanwhile (tracking goes on)."""
+        """Local BA with the map lock released (the listeners go on meanwhile): on the local-mapping
+        thread, or with ``track_during_ba`` in the child process while tracking goes on.
+
+        The tracker waits for each keyframe's mapping by default, so nothing needs the GIL from the
+        solve but the listeners and the prefetch thread. In the thread, BA skips the process's
+        pickling and pipe: alternating runs (a quiet host), KITTI 07 with the shipped network 9.2 10.1
+        10.3 10.1 fps against 9.1 9.0 9.8 9.2 for the process (BA wait 4.8-5.4 against 5.9-6.3 s a
+        run), KITTI 06 stereo 12.7 14.0 13.1 11.9 against 12.4 12.7 13.0 12.3 (0.47-0.57 against
+        0.69-0.77 s), the demo 21.9 23.3 20.2 against 18.8 21.3 19.6; the same ATE in every run."""
         if self.track_during_ba and self._mapping_kf in self.frontend.pending_mapping:
             self.frontend.pending_mapping.remove(self._mapping_kf)
         with self.lock.released():
             t1 = time.perf_counter()
-            res = self._ba_process.solve(*args)
+            res = bundle_adjust(*args) if self._ba_process is None else self._ba_process.solve(*args)
             _add(self.worker_ms, "ba_wait", t1)
         return res
 
@@ -277,7 +290,7 @@ class SlamSystem:
             self.listener_worker.drain()
 
     def close(self) -> None:
-        """Stop the workers (after their queued keyframes) and the BA process; the system stays readable."""
+        """Stop the workers (after their queued keyframes) and the BA process if any; the system stays readable."""
         if self.worker is not None:
             try:
                 self.drain()

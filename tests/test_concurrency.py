@@ -58,6 +58,8 @@ def test_concurrent_run_maps_and_dispatches_every_keyframe(tmp_path, track_durin
     cfg = _cfg(tmp_path / "c", True)
     cfg = cfg.model_copy(update={"slam": cfg.slam.model_copy(update={"track_during_ba": track_during_ba})})
     p = Pipeline(cfg)
+    # BA goes to a child process only when the tracker runs beside it; else the mapping thread solves it.
+    assert (p.system._ba_process is not None) == track_during_ba
     seen = []
     p.system.add_keyframe_listener(lambda kf, frame, depth: seen.append(kf.id))
     s = p.run(progress=False)
