@@ -7,10 +7,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from app.console import rich_console
 from rich.table import Table
 
 from app.config import load_config
+from app.console import rich_console
 from slam.baseline import FrameToFrameOdometry
 from slam.datasets import build_dataset
 from slam.depth import DepthConfig, SensorDepth, build_depth_source

@@ -15,9 +15,9 @@ import time
 
 import numpy as np
 import threadpoolctl
-from app.console import rich_console
 from rich.table import Table
 
+from app.console import rich_console
 from slam.bundle_adjustment import BAProblem, BundleAdjustmentConfig, bundle_adjust
 from slam.geometry import inv_se3, project
 

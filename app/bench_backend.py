@@ -11,8 +11,9 @@ import math
 import time
 
 import numpy as np
-from app.console import rich_console
 from rich.table import Table
+
+from app.console import rich_console
 
 
 def _circuit(n: int, step_m: float = 1.0, radius_m: float = 80.0) -> np.ndarray:

@@ -13,10 +13,10 @@ import time
 from pathlib import Path
 
 import numpy as np
-from app.console import rich_console
 from rich.table import Table
 
 from app.config import load_config
+from app.console import rich_console
 from app.pipeline import Pipeline
 from maps.map_file import MAP_FILE, read_map, restore_map
 from slam.metrics import evaluate

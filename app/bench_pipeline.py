@@ -19,10 +19,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from app.console import rich_console
 from rich.table import Table
 
 from app.config import load_config
+from app.console import rich_console
 from slam.paths import shared_dataset
 
 log = logging.getLogger(__name__)

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from app.console import rich_console
 from rich.table import Table
 
 from app.config import load_config
+from app.console import rich_console
 from slam.datasets import build_dataset
 from slam.depth import StereoDepth
 from slam.features import FeatureConfig, OrbExtractor, backproject, depth_at_keypoints, extract_features

@@ -15,10 +15,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from app.console import rich_console
 from rich.table import Table
 
 from app.config import load_config
+from app.console import rich_console
 from app.pipeline import Pipeline
 from app.viewer import NullViewer
 from slam.datasets import build_dataset
@@ -86,8 +86,9 @@ def bench_viewer(n_frames: int = 150, width: int = 640, height: int = 480, repea
     t.add_row("back-to-back pairs", "", "", " ".join(f"{r:.3f}" for r in pair_ratios))
     t.add_row("viewer.update share of wall", "", f"{100 * out['viewer_update_share']:.1f} %", "")
     t.add_row("each run, wall s", " ".join(f"{w:.1f}" for w in out["all_wall_s"]["null"]), " ".join(f"{w:.1f}" for w in out["all_wall_s"]["rrd"]), "")
-    rich_console().print(t)
-    rich_console().print(f"wall-time ratio --rrd / --no-viz: {out['wall_ratio']:.3f} (target <= 1.2)")
+    console = rich_console()
+    console.print(t)
+    console.print(f"wall-time ratio --rrd / --no-viz: {out['wall_ratio']:.3f} (target <= 1.2)")
     return out
 
 

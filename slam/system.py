@@ -18,7 +18,6 @@ from typing import Any, Callable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from slam.bundle_adjustment import bundle_adjust
 from slam.concurrency import BundleAdjustProcess, KeyframeWorker, MapLock
 
 from slam.depth import DepthConfig, DepthPredictor, DepthSource, build_depth_source
@@ -130,11 +129,13 @@ class SlamSystem:
             if self.track_during_ba:
                 self.frontend.before_keyframe = self._wait_for_ba
             if cfg.frontend.mapping.ba.enabled:
-                self.frontend.mapper.solve = self._solve_released
+                self._solve = self.frontend.mapper.solve  # the solver --sync calls
                 if self.track_during_ba:
                     # The tracker runs beside the solve only here: BA's many small numpy steps (and
                     # gtsam's solve) hold the GIL, so it goes to a child process.
                     self._ba_process = BundleAdjustProcess()
+                    self._solve = self._ba_process.solve
+                self.frontend.mapper.solve = self._solve_released
 
     def add_keyframe_listener(self, fn: KeyframeListener, prepare: Prepare | None = None) -> None:
         """Call ``fn(keyframe, frame, depth_m)`` after each new keyframe (depth_m None in monocular mode).
@@ -269,7 +270,7 @@ class SlamSystem:
             self.frontend.pending_mapping.remove(self._mapping_kf)
         with self.lock.released():
             t1 = time.perf_counter()
-            res = bundle_adjust(*args) if self._ba_process is None else self._ba_process.solve(*args)
+            res = self._solve(*args)
             _add(self.worker_ms, "ba_wait", t1)
         return res
 
