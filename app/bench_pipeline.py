@@ -7,6 +7,11 @@ ORB extraction plus one brute-force descriptor match per frame, measured on the 
 the same command right after the runs; the ratio is the mean frame time over it. The long case
 (the synthetic loop at many frames) also gives the p99 frame time over its last 1000 frames
 against frames 500-1500, the slowest keyframe task of the first and last blocks, and peak RSS.
+
+``repeat`` runs each case's pair (and its floor) that many times in turn. This machine's speed moves by
+30 % within minutes (KITTI 07 concurrent: 6.5 to 9.8 fps for the same code in one hour), so one run's
+fps is not a figure: the report gives every repetition, each ratio against its own floor, and the
+medians; the run tables show the repetition of median concurrent fps.
 """
 
 from __future__ import annotations
@@ -113,29 +118,47 @@ def run_case(cfg) -> dict:
 
 
 def bench_pipeline(cases: list[str], out_dir: str, sync: bool = True, n_frames: int | None = None,
-                   json_out: Path | None = None) -> dict:
-    """Run ``cases`` (``CASES``) concurrent, and ``--sync`` too when ``sync``; print and return the figures."""
+                   json_out: Path | None = None, repeat: int = 1) -> dict:
+    """Run ``cases`` (``CASES``) concurrent, and ``--sync`` too when ``sync``, ``repeat`` times in turn;
+    print and return the figures (module docstring)."""
     results: dict = {}
     for case in cases:
         cfg = case_config(case, out_dir, True, n_frames)
         if cfg is None:
             log.warning("bench pipeline: %s skipped (its data is not in ../shared/data)", case)
             continue
-        res = {"concurrent": run_case(cfg)}
-        if sync:
-            res["sync"] = run_case(case_config(case, out_dir, False, n_frames))
-        res["floor_ms"] = floor_ms(cfg)
-        for r in (res["concurrent"], res.get("sync")):
-            if r is not None:
-                r["ratio_to_floor"] = r["frame_ms_mean"] / res["floor_ms"]
-        a, b = res["concurrent"].get("ate_se3_m"), (res.get("sync") or {}).get("ate_se3_m")
-        if a is not None and b:
-            res["ate_change_vs_sync"] = a / b - 1.0
+        reps = [_repetition(case, cfg, out_dir, sync, n_frames) for _ in range(repeat)]
+        by_fps = sorted(range(repeat), key=lambda i: reps[i]["concurrent"]["fps"])
+        res = dict(reps[by_fps[(repeat - 1) // 2]])
+        if repeat > 1:
+            res["repeats"] = [{"fps_concurrent": r["concurrent"]["fps"], "ratio_concurrent": r["concurrent"]["ratio_to_floor"],
+                               "fps_sync": (r.get("sync") or {}).get("fps"), "floor_ms": r["floor_ms"],
+                               "ate_se3_m_concurrent": r["concurrent"].get("ate_se3_m"),
+                               "ate_change_vs_sync": r.get("ate_change_vs_sync")} for r in reps]
+            res["median"] = {k: float(np.median([r[k] for r in res["repeats"]]))
+                             for k in ("fps_concurrent", "ratio_concurrent", "floor_ms")}
+            if sync:
+                res["median"]["fps_sync"] = float(np.median([r["fps_sync"] for r in res["repeats"]]))
         results[case] = res
         if json_out is not None:
             json_out.write_text(json.dumps(results, indent=1))
     _print(results)
     return results
+
+
+def _repetition(case: str, cfg, out_dir: str, sync: bool, n_frames: int | None) -> dict:
+    """One concurrent run, the ``--sync`` run when ``sync``, and the floor measured right after them."""
+    res = {"concurrent": run_case(cfg)}
+    if sync:
+        res["sync"] = run_case(case_config(case, out_dir, False, n_frames))
+    res["floor_ms"] = floor_ms(cfg)
+    for r in (res["concurrent"], res.get("sync")):
+        if r is not None:
+            r["ratio_to_floor"] = r["frame_ms_mean"] / res["floor_ms"]
+    a, b = res["concurrent"].get("ate_se3_m"), (res.get("sync") or {}).get("ate_se3_m")
+    if a is not None and b:
+        res["ate_change_vs_sync"] = a / b - 1.0
+    return res
 
 
 def _print(results: dict) -> None:
@@ -155,6 +178,22 @@ def _print(results: dict) -> None:
                       f"{r['p50_ms']:.0f}", f"{r['p99_ms']:.0f}", f"{res['floor_ms']:.1f}", f"{r['ratio_to_floor']:.1f}",
                       "-" if ate is None else f"{ate:.4f}", "" if change is None else f"{100 * change:+.1f} %", worker)
     rich_console().print(t)
+    if any("repeats" in res for res in results.values()):
+        t = Table(title="repetitions in turn (each ratio against the floor measured right after it); median")
+        for c in ("case", "fps concurrent", "ratio", "fps sync", "floor ms", "ATE vs sync"):
+            t.add_column(c, justify="left" if c == "case" else "right")
+        for case, res in results.items():
+            if "repeats" not in res:
+                continue
+            def row(label: str, r: dict) -> None:
+                ch = r.get("ate_change_vs_sync")
+                t.add_row(label, f"{r['fps_concurrent']:.1f}", f"{r['ratio_concurrent']:.2f}",
+                          "" if r.get("fps_sync") is None else f"{r['fps_sync']:.1f}", f"{r['floor_ms']:.1f}",
+                          "" if ch is None else f"{100 * ch:+.1f} %")
+            for r in res["repeats"]:
+                row(case, r)
+            row(f"{case} median", res["median"])
+        rich_console().print(t)
     for case, res in results.items():
         r = res["concurrent"]
         if "p99_growth" in r:

@@ -538,6 +538,7 @@ def bench_pipeline_cmd(
     sync: bool = typer.Option(True, "--sync/--no-sync", help="Also run each case with --sync, for the comparison."),
     out_dir: Path = typer.Option(Path("/tmp/semslam-bench-pipeline"), "--out-dir", "-o", help="Results root of the runs."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write the figures to this JSON file (after each case)."),
+    repeat: int = typer.Option(1, "--repeat", "-r", min=1, help="Run each case (concurrent, --sync, floor) this many times in turn and report the medians: this machine's speed moves by 30 % within minutes."),
 ) -> None:
     """Whole-pipeline fps and frame time p50 / p99, concurrent against --sync, and the ratio to ORB + one match."""
     from app.bench_pipeline import CASES, bench_pipeline
@@ -545,7 +546,7 @@ def bench_pipeline_cmd(
     bad = [c for c in case if c not in CASES]
     if bad:
         raise typer.BadParameter(f"unknown case {bad[0]!r}; expected one of {', '.join(CASES)}", param_hint="--case")
-    bench_pipeline(case, str(out_dir), sync=sync, n_frames=n_frames, json_out=json_out)
+    bench_pipeline(case, str(out_dir), sync=sync, n_frames=n_frames, json_out=json_out, repeat=repeat)
 
 
 def _shared_default(path: Optional[Path], name: str, what: str) -> Path:
