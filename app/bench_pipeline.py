@@ -136,9 +136,7 @@ def bench_pipeline(cases: list[str], out_dir: str, sync: bool = True, n_frames: 
                                "ate_se3_m_concurrent": r["concurrent"].get("ate_se3_m"),
                                "ate_change_vs_sync": r.get("ate_change_vs_sync")} for r in reps]
             res["median"] = {k: float(np.median([r[k] for r in res["repeats"]]))
-                             for k in ("fps_concurrent", "ratio_concurrent", "floor_ms")}
-            if sync:
-                res["median"]["fps_sync"] = float(np.median([r["fps_sync"] for r in res["repeats"]]))
+                             for k in ("fps_concurrent", "ratio_concurrent", "fps_sync", "floor_ms") if sync or k != "fps_sync"}
         results[case] = res
         if json_out is not None:
             json_out.write_text(json.dumps(results, indent=1))
@@ -183,16 +181,12 @@ def _print(results: dict) -> None:
         for c in ("case", "fps concurrent", "ratio", "fps sync", "floor ms", "ATE vs sync"):
             t.add_column(c, justify="left" if c == "case" else "right")
         for case, res in results.items():
-            if "repeats" not in res:
-                continue
-            def row(label: str, r: dict) -> None:
+            rows = [(case, r) for r in res.get("repeats", [])]
+            for label, r in rows + ([(f"{case} median", res["median"])] if rows else []):
                 ch = r.get("ate_change_vs_sync")
                 t.add_row(label, f"{r['fps_concurrent']:.1f}", f"{r['ratio_concurrent']:.2f}",
                           "" if r.get("fps_sync") is None else f"{r['fps_sync']:.1f}", f"{r['floor_ms']:.1f}",
                           "" if ch is None else f"{100 * ch:+.1f} %")
-            for r in res["repeats"]:
-                row(case, r)
-            row(f"{case} median", res["median"])
         rich_console().print(t)
     for case, res in results.items():
         r = res["concurrent"]
